@@ -5,7 +5,7 @@ path). Every object written is read back and compared; a device that is not what
 config says it is, or that does not take a setting, stops the start-up with a
 :class:`BringupError` that says which node, which object and what was found.
 
-Objects and layouts: BRIEF §3.
+Objects: BRIEF §3; the PDO mappings come from the bus layout table (kneectl/bus/layout.py).
 """
 
 from __future__ import annotations
@@ -19,6 +19,10 @@ from dataclasses import dataclass, field
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
+from kneectl.bus import layout
+from kneectl.bus.cia402 import MODE_CYCLIC_SYNCHRONOUS_TORQUE
+from kneectl.bus.layout import COB_INVALID, PDOS_PER_DIRECTION, Direction, Pdo
+from kneectl.bus.nmt import NmtCommand, NmtState
 from kneectl.config import Config
 
 __all__ = ["Bringup", "BringupError", "BringupReport"]
@@ -26,13 +30,6 @@ __all__ = ["Bringup", "BringupError", "BringupReport"]
 DEVICE_TYPE_CIA402_SERVO = 0x00020192
 CIA406_PROFILE = 0x0196
 MAXON_VENDOR_ID = 0x000000FB
-
-NMT_RESET_NODE = 0x81
-NMT_START = 0x01
-NMT_PRE_OPERATIONAL = 0x80
-
-COB_INVALID = 0x80000000
-TRANSMISSION_SYNCHRONOUS = 1
 
 # (index, sub) -> struct format (little-endian)
 U8, I8, U16, I16, U32, I32 = "<B", "<b", "<H", "<h", "<I", "<i"
@@ -47,10 +44,6 @@ class BringupReport:
     steps: list[str] = field(default_factory=list)
     drive_identity: dict[str, int] = field(default_factory=dict)
     sensor_identity: dict[str, int] = field(default_factory=dict)
-
-
-def _mapping(index: int, sub: int, bits: int) -> int:
-    return (index << 16) | (sub << 8) | bits
 
 
 class Bringup:
@@ -142,15 +135,15 @@ class Bringup:
         booted = {self.drive_id: threading.Event(), self.sensor_id: threading.Event()}
 
         def on_heartbeat(can_id: int, data: bytearray, _timestamp: float) -> None:
-            node_id = can_id - 0x700
-            if node_id in booted and len(data) == 1 and data[0] == 0:
+            node_id = can_id - layout.HEARTBEAT_BASE
+            if node_id in booted and len(data) == 1 and data[0] == NmtState.BOOTUP:
                 booted[node_id].set()
 
         for node_id in booted:
-            self.network.subscribe(0x700 + node_id, on_heartbeat)
+            self.network.subscribe(layout.HEARTBEAT_BASE + node_id, on_heartbeat)
         try:
             for node in (self.drive, self.sensor):
-                node.nmt.send_command(NMT_RESET_NODE)
+                node.nmt.send_command(NmtCommand.RESET_NODE)
             deadline = time.monotonic() + self.cfg.daemon.boot_timeout_s
             for node in (self.drive, self.sensor):
                 if not booted[self._id(node)].wait(max(0.0, deadline - time.monotonic())):
@@ -161,7 +154,7 @@ class Bringup:
                     )
         finally:
             for node_id in booted:
-                self.network.unsubscribe(0x700 + node_id, on_heartbeat)
+                self.network.unsubscribe(layout.HEARTBEAT_BASE + node_id, on_heartbeat)
         self.log("boot-up received", {"drive": self.drive_id, "sensor": self.sensor_id})
 
     def verify_identity(self) -> None:
@@ -201,45 +194,41 @@ class Bringup:
             },
         )
 
-    def _pdo(
-        self, node: canopen.RemoteNode, comm: int, cob_id: int, entries: tuple[int, ...]
-    ) -> None:
+    def _pdo(self, node: canopen.RemoteNode, pdo: Pdo) -> None:
         """CiA 301 remapping: invalidate, clear, map, count, validate — each read back."""
-        mapping = comm + 0x200
+        comm, mapping, cob_id = pdo.comm_index, pdo.mapping_index, pdo.cob_id(self._id(node))
         self.write(node, comm, 1, U32, cob_id | COB_INVALID)
-        self.write(node, comm, 2, U8, TRANSMISSION_SYNCHRONOUS)
+        self.write(node, comm, 2, U8, pdo.transmission)
         self.write(node, mapping, 0, U8, 0)
-        for sub, entry in enumerate(entries, start=1):
-            self.write(node, mapping, sub, U32, entry)
-        self.write(node, mapping, 0, U8, len(entries))
+        for sub, obj in enumerate(pdo.objects, start=1):
+            self.write(node, mapping, sub, U32, obj.mapping_entry)
+        self.write(node, mapping, 0, U8, len(pdo.objects))
         self.write(node, comm, 1, U32, cob_id)
 
-    def _disable_pdo(self, node: canopen.RemoteNode, comm: int, cob_id: int) -> None:
-        self.write(node, comm, 1, U32, cob_id | COB_INVALID, optional=True)
+    def _disable_pdo(self, node: canopen.RemoteNode, direction: Direction, number: int) -> None:
+        unused = Pdo(self._name_of(node), direction, number, ())
+        cob_id = unused.cob_id(self._id(node))
+        self.write(node, unused.comm_index, 1, U32, cob_id | COB_INVALID, optional=True)
+
+    def _name_of(self, node: canopen.RemoteNode) -> str:
+        return "drive" if node is self.drive else "sensor"
 
     def configure(self) -> None:
         cfg = self.cfg
         d, s = self.drive, self.sensor
-        # the drive: RPDO1 controlword + target torque; TPDO1 statusword + position + torque;
-        # TPDO2 velocity (BRIEF §3). Everything else off.
-        self._pdo(
-            d, 0x1400, 0x200 + self.drive_id, (_mapping(0x6040, 0, 16), _mapping(0x6071, 0, 16))
-        )
-        for i in range(1, 4):
-            self._disable_pdo(d, 0x1400 + i, 0x200 + 0x100 * i + self.drive_id)
-        self._pdo(
-            d,
-            0x1800,
-            0x180 + self.drive_id,
-            (_mapping(0x6041, 0, 16), _mapping(0x6064, 0, 32), _mapping(0x6077, 0, 16)),
-        )
-        self._pdo(d, 0x1801, 0x280 + self.drive_id, (_mapping(0x606C, 0, 32),))
-        for i in range(2, 4):
-            self._disable_pdo(d, 0x1800 + i, 0x180 + 0x100 * i + self.drive_id)
-        # the sensor: TPDO1 position value
-        self._pdo(s, 0x1800, 0x180 + self.sensor_id, (_mapping(0x6004, 0, 32),))
-        for i in range(1, 4):
-            self._disable_pdo(s, 0x1800 + i, 0x180 + 0x100 * i + self.sensor_id)
+        # the PDOs of the bus layout table (BRIEF §3); of each node's directions in use, the
+        # other PDOs off
+        for node in (d, s):
+            node_pdos = layout.node_pdos(self._name_of(node))
+            for direction in Direction:
+                pdos = [p for p in node_pdos if p.direction is direction]
+                for pdo in pdos:
+                    self._pdo(node, pdo)
+                if pdos:
+                    used = {p.number for p in pdos}
+                    for number in range(1, PDOS_PER_DIRECTION + 1):
+                        if number not in used:
+                            self._disable_pdo(node, direction, number)
         self.log("PDO mappings written and read back", {})
 
         # heartbeats: both produce; the drive consumes the master's (defence in depth)
@@ -259,9 +248,9 @@ class Bringup:
         )
 
         # the drive's mode and limits
-        self.write(d, 0x6060, 0, I8, 10)  # cyclic synchronous torque
+        self.write(d, 0x6060, 0, I8, MODE_CYCLIC_SYNCHRONOUS_TORQUE)
         mode = self.read(d, 0x6061, 0, I8)
-        if mode != 10:
+        if mode != MODE_CYCLIC_SYNCHRONOUS_TORQUE:
             raise BringupError(
                 f"drive: modes of operation display 0x6061 = {mode}, expected 10 (CST)"
             )
@@ -295,9 +284,11 @@ class Bringup:
 
     def start_nodes(self) -> None:
         for node in (self.drive, self.sensor):
-            node.nmt.send_command(NMT_START)
+            node.nmt.send_command(NmtCommand.START)
         self.log("NMT start sent", {})
 
     def stop_nodes(self) -> None:
+        """Both nodes to pre-operational: no PDOs any more, SDO still answered."""
         for node in (self.drive, self.sensor):
-            node.nmt.send_command(NMT_PRE_OPERATIONAL)
+            node.nmt.send_command(NmtCommand.ENTER_PRE_OPERATIONAL)
+        self.log("NMT enter pre-operational sent", {})

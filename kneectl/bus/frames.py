@@ -14,8 +14,9 @@ Two wire formats, chosen by the bus's interface:
 A decoded frame is a small int64 vector (``F_*`` indices) the caller preallocates. Nothing
 here allocates; malformed input returns a negative status instead of raising.
 
-CANopen payloads (little-endian, CiA 301) are packed and unpacked by the ``*_pdo`` helpers
-of the BRIEF §3 layouts.
+CANopen payloads (little-endian, CiA 301) are read and written by :func:`read_field` and
+:func:`write_field`, with the ``(offset, bytes, signed)`` of a mapped object that the bus
+layout table (kneectl/bus/layout.py) gives.
 """
 
 from __future__ import annotations
@@ -109,7 +110,7 @@ _KEYS = (
 
 
 def _key_table() -> np.ndarray:
-    """The msgpack encodings of the keys, concatenated, and their offsets (built once)."""
+    """The msgpack encodings of the keys, concatenated (built once, walked by _put_key)."""
     return np.frombuffer(b"".join(bytes([0xA0 | len(k)]) + k.encode() for k in _KEYS), np.uint8)
 
 
@@ -439,6 +440,32 @@ def frame_u32(frame: np.ndarray, offset: int) -> int:  # pragma: no cover
 def frame_i32(frame: np.ndarray, offset: int) -> int:  # pragma: no cover
     v = frame_u32(frame, offset)
     return v - 0x100000000 if v >= 0x80000000 else v
+
+
+@njit(cache=True, nogil=True)
+def read_field(frame: np.ndarray, field: tuple[int, int, int]) -> int:  # pragma: no cover
+    """The value of a mapped object ``field = (offset, bytes, signed)`` in a decoded frame."""
+    offset, size, signed = field
+    if size == 1:
+        v = int(frame[F_DATA + offset])
+        return v - 0x100 if signed and v >= 0x80 else v
+    if size == 2:
+        return frame_i16(frame, offset) if signed else frame_u16(frame, offset)
+    return frame_i32(frame, offset) if signed else frame_u32(frame, offset)
+
+
+@njit(cache=True, nogil=True)
+def write_field(  # pragma: no cover - jitted
+    data: np.ndarray, field: tuple[int, int, int], value: int
+) -> None:
+    """Write ``value`` (two's complement when negative) as the mapped object ``field``."""
+    offset, size, _signed = field
+    if size == 1:
+        data[offset] = value & 0xFF
+    elif size == 2:
+        put_u16(data, offset, value)
+    else:
+        put_u32(data, offset, value)
 
 
 @njit(cache=True, nogil=True)

@@ -26,7 +26,9 @@ from numba import njit
 
 from kneectl.bus import cia402 as C
 from kneectl.bus import frames as fr
+from kneectl.bus import layout as bl
 from kneectl.bus.native import now_ns, recv_bytes, send_bytes, sleep_until_ns, wait_readable_ns
+from kneectl.bus.nmt import STATE_MASK, NmtState
 from kneectl.control import kernel as K
 from kneectl.control.trajectory import (
     evaluate,
@@ -68,12 +70,6 @@ GOT_ALL = 7
 # the controller's inputs: the angle sensor's angle and the drive's velocity (TPDO2)
 GOT_CONTROL_INPUTS = GOT_SENSOR | GOT_TPDO2
 
-NMT_BOOTUP = 0x00
-NMT_STOPPED = 0x04
-NMT_OPERATIONAL = 0x05
-NMT_PRE_OPERATIONAL = 0x7F
-
-SYNC_COB = 0x080
 START_TIMEOUT_CYCLES_FACTOR = 3  # STARTING may take this many state timeouts
 
 
@@ -125,43 +121,48 @@ def _dispatch(  # pragma: no cover - jitted
     dlc = frame[fr.F_DLC]
     drive = int(lp[L.LP_DRIVE_ID])
     sensor = int(lp[L.LP_SENSOR_ID])
-    if cob == 0x180 + drive or cob == 0x280 + drive or cob == 0x180 + sensor:
+    drive_tpdo1 = bl.DRIVE_TPDO1_BASE + drive
+    drive_tpdo2 = bl.DRIVE_TPDO2_BASE + drive
+    if cob in (drive_tpdo1, drive_tpdo2, bl.SENSOR_TPDO1_BASE + sensor):
         if not in_window:
             rx[RX_LATE] += 1  # the last cycle's, too late to use
             return
-        if cob == 0x180 + drive:
-            if dlc != 8:
+        if cob == drive_tpdo1:
+            if dlc != bl.DRIVE_TPDO1_DLC:
                 rx[RX_MALFORMED] += 1  # counts as missing
                 return
-            rx[RX_STATUSWORD] = fr.frame_u16(frame, 0)
-            rx[RX_POSITION] = fr.frame_i32(frame, 2)
-            rx[RX_TORQUE_PERMILLE] = fr.frame_i16(frame, 6)
+            rx[RX_STATUSWORD] = fr.read_field(frame, bl.STATUSWORD)
+            rx[RX_POSITION] = fr.read_field(frame, bl.POSITION_ACTUAL)
+            rx[RX_TORQUE_PERMILLE] = fr.read_field(frame, bl.TORQUE_ACTUAL)
             rx[RX_GOT] |= GOT_TPDO1
-        elif cob == 0x280 + drive:
-            if dlc != 4:
+        elif cob == drive_tpdo2:
+            if dlc != bl.DRIVE_TPDO2_DLC:
                 rx[RX_MALFORMED] += 1
                 return
-            rx[RX_VELOCITY] = fr.frame_i32(frame, 0)
+            rx[RX_VELOCITY] = fr.read_field(frame, bl.VELOCITY_ACTUAL)
             rx[RX_GOT] |= GOT_TPDO2
         else:
-            if dlc != 4:
+            if dlc != bl.SENSOR_TPDO1_DLC:
                 rx[RX_MALFORMED] += 1
                 return
-            rx[RX_SENSOR_COUNTS] = fr.frame_u32(frame, 0)
+            rx[RX_SENSOR_COUNTS] = fr.read_field(frame, bl.SENSOR_POSITION)
             rx[RX_GOT] |= GOT_SENSOR
         rx[RX_SEEN] |= rx[RX_GOT]
-    elif cob == 0x700 + drive or cob == 0x700 + sensor:
-        if dlc != 1:
+    elif cob == bl.HEARTBEAT_BASE + drive or cob == bl.HEARTBEAT_BASE + sensor:
+        if dlc != bl.HEARTBEAT_DLC:
             rx[RX_MALFORMED] += 1
             return
-        state = frame[fr.F_DATA] & 0x7F
-        slot = RX_DRIVE_NMT if cob == 0x700 + drive else RX_SENSOR_NMT
+        state = frame[fr.F_DATA] & STATE_MASK
+        from_drive = cob == bl.HEARTBEAT_BASE + drive
+        slot = RX_DRIVE_NMT if from_drive else RX_SENSOR_NMT
         if state != rx[slot]:
-            _push_event(events, events_head, st, t_s, L.EV_NMT, cob - 0x700, state, 0.0, 0.0)
+            _push_event(
+                events, events_head, st, t_s, L.EV_NMT, cob - bl.HEARTBEAT_BASE, state, 0.0, 0.0
+            )
         rx[slot] = state
-        rx[RX_DRIVE_HB_NS if cob == 0x700 + drive else RX_SENSOR_HB_NS] = now
-    elif cob == 0x080 + drive or cob == 0x080 + sensor:
-        if dlc != 8:
+        rx[RX_DRIVE_HB_NS if from_drive else RX_SENSOR_HB_NS] = now
+    elif cob == bl.EMCY_BASE + drive or cob == bl.EMCY_BASE + sensor:
+        if dlc != bl.EMCY_DLC:
             rx[RX_MALFORMED] += 1
             return
         code = fr.frame_u16(frame, 0)
@@ -169,9 +170,9 @@ def _dispatch(  # pragma: no cover - jitted
         hi = fr.frame_u32(frame, 4)
         rx[RX_EMCY_COUNT] += 1
         rx[RX_LAST_EMCY] = code
-        _push_event(events, events_head, st, t_s, L.EV_EMCY, cob - 0x080, code, lo, hi)
+        _push_event(events, events_head, st, t_s, L.EV_EMCY, cob - bl.EMCY_BASE, code, lo, hi)
         if code != 0:  # 0x0000: error reset / no error
-            rx[RX_DRIVE_EMCY if cob == 0x080 + drive else RX_SENSOR_EMCY] = code
+            rx[RX_DRIVE_EMCY if cob == bl.EMCY_BASE + drive else RX_SENSOR_EMCY] = code
 
 
 @njit(cache=True, nogil=True)
@@ -284,7 +285,7 @@ def run_loop(
     """Run cycles until told to stop (mailbox). Returns the number of cycles run."""
     period = int(lp[L.LP_PERIOD_NS])
     rx_window = int(lp[L.LP_RX_WINDOW_NS])
-    drive_id = int(lp[L.LP_DRIVE_ID])
+    rpdo1_cob = bl.DRIVE_RPDO1_BASE + int(lp[L.LP_DRIVE_ID])
     master_hb = int(lp[L.LP_MASTER_HEARTBEAT_NS])
     pdo_limit = int(lp[L.LP_PDO_MISSING_CYCLES])
     timeout_cycles = int(lp[L.LP_STATE_TIMEOUT_CYCLES])
@@ -356,11 +357,12 @@ def run_loop(
 
         # 2. SYNC, and the master heartbeat when due
         sync_ns = now_ns(ts)
-        if not _send(lp, addr, txbuf, txdata, SYNC_COB, 0):
+        if not _send(lp, addr, txbuf, txdata, bl.SYNC_COB, bl.SYNC_DLC):
             send_errors += 1
         if sync_ns >= next_hb:
-            txdata[0] = NMT_OPERATIONAL
-            if not _send(lp, addr, txbuf, txdata, 0x700 + int(lp[L.LP_MASTER_ID]), 1):
+            txdata[0] = NmtState.OPERATIONAL
+            master_cob = bl.HEARTBEAT_BASE + int(lp[L.LP_MASTER_ID])
+            if not _send(lp, addr, txbuf, txdata, master_cob, bl.HEARTBEAT_DLC):
                 send_errors += 1
             next_hb += master_hb
             if next_hb < sync_ns:
@@ -407,9 +409,9 @@ def run_loop(
         disagreement_run = disagreement_run + 1 if disagreement > lp[L.LP_DISAGREEMENT_RAD] else 0
         confirmed_disagreement = disagreement if disagreement_run >= disagreement_limit else 0.0
         torque_actual = rx[RX_TORQUE_PERMILLE] * nm_per_pm
-        if rx[RX_DRIVE_NMT] == NMT_OPERATIONAL:
+        if rx[RX_DRIVE_NMT] == NmtState.OPERATIONAL:
             seen_operational |= 1
-        if rx[RX_SENSOR_NMT] == NMT_OPERATIONAL:
+        if rx[RX_SENSOR_NMT] == NmtState.OPERATIONAL:
             seen_operational |= 2
 
         # 4b. commands (the mailbox), checked against the state the cycle is in
@@ -518,10 +520,10 @@ def run_loop(
             ):
                 fault = S.F_SENSOR_HEARTBEAT_LOST
                 fault_value = (now - rx[RX_SENSOR_HB_NS]) * 1e-6
-            elif (seen_operational & 1) and rx[RX_DRIVE_NMT] != NMT_OPERATIONAL:
+            elif (seen_operational & 1) and rx[RX_DRIVE_NMT] != NmtState.OPERATIONAL:
                 fault = S.F_DRIVE_NMT_STATE
                 fault_value = rx[RX_DRIVE_NMT]
-            elif (seen_operational & 2) and rx[RX_SENSOR_NMT] != NMT_OPERATIONAL:
+            elif (seen_operational & 2) and rx[RX_SENSOR_NMT] != NmtState.OPERATIONAL:
                 fault = S.F_SENSOR_NMT_STATE
                 fault_value = rx[RX_SENSOR_NMT]
             elif overrun_streak >= overrun_limit:
@@ -728,9 +730,9 @@ def run_loop(
             permille = max_pm
         elif permille < -max_pm:
             permille = -max_pm
-        fr.put_u16(txdata, 0, controlword)
-        fr.put_u16(txdata, 2, int(permille))
-        if not _send(lp, addr, txbuf, txdata, 0x200 + drive_id, 4):
+        fr.write_field(txdata, bl.CONTROLWORD, controlword)
+        fr.write_field(txdata, bl.TARGET_TORQUE, int(permille))
+        if not _send(lp, addr, txbuf, txdata, rpdo1_cob, bl.DRIVE_RPDO1_DLC):
             send_errors += 1
         else:
             send_errors = 0 if send_errors < pdo_limit else send_errors
@@ -810,9 +812,9 @@ def run_loop(
 
         if mb[L.MB_STOP_LOOP] != 0.0 and state != L.S_STOPPED:
             # told to leave at once: never leave the drive with torque on
-            fr.put_u16(txdata, 0, C.CW_QUICK_STOP)
-            fr.put_u16(txdata, 2, 0)
-            _send(lp, addr, txbuf, txdata, 0x200 + drive_id, 4)
+            fr.write_field(txdata, bl.CONTROLWORD, C.CW_QUICK_STOP)
+            fr.write_field(txdata, bl.TARGET_TORQUE, 0)
+            _send(lp, addr, txbuf, txdata, rpdo1_cob, bl.DRIVE_RPDO1_DLC)
         if state == L.S_STOPPED or mb[L.MB_STOP_LOOP] != 0.0:
             st[L.ST_SEQ] += 1.0
             st[L.ST_STATE] = L.S_STOPPED

@@ -27,6 +27,8 @@ from kneectl.bus import native
 from kneectl.bus.bringup import Bringup, BringupError
 from kneectl.bus.cia402 import STATE_NAMES as DRIVE_STATE_NAMES
 from kneectl.bus.emcy import describe_error_code
+from kneectl.bus.layout import cycle_receive_cob_ids
+from kneectl.bus.nmt import state_name as nmt_state_name
 from kneectl.bus.spec import BusSpec, open_bus
 from kneectl.config import Config
 from kneectl.control.trajectory import gait_cycle_s
@@ -60,7 +62,6 @@ ALLOWED_IN = {
     "stop": ("RUNNING",),
     "reset": ("FAULT",),
 }
-NMT_NAMES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 MOTION_NAMES = {L.M_NONE: None, L.M_JOG: "jog", L.M_APPROACH: "approach", L.M_GAIT: "gait"}
 
 
@@ -133,19 +134,11 @@ class Daemon:
         network.listeners.append(_TolerantListener())  # type: ignore[arg-type]
         network.connect()
         try:
-            bringup = Bringup(network, cfg, lambda msg, kv: self.log.info(msg, **kv))
+            bringup = Bringup(network, cfg, self._log_step)
             bringup.reset_and_wait_for_boot()
             bringup.verify_identity()
             bringup.configure()
-            receive = (
-                0x180 + cfg.bus.drive_node_id,
-                0x280 + cfg.bus.drive_node_id,
-                0x180 + cfg.bus.sensor_node_id,
-                0x080 + cfg.bus.drive_node_id,
-                0x080 + cfg.bus.sensor_node_id,
-                0x700 + cfg.bus.drive_node_id,
-                0x700 + cfg.bus.sensor_node_id,
-            )
+            receive = cycle_receive_cob_ids(cfg.bus.drive_node_id, cfg.bus.sensor_node_id)
             sock = native.open_bus_socket(self.bus_spec, receive)
             self.loop = ControlLoop(cfg, sock)
             compile_s = self.loop.compile()
@@ -173,6 +166,9 @@ class Daemon:
         gc.collect()
         gc.freeze()  # start-up's objects never need scanning again
         self.notifier.ready()
+
+    def _log_step(self, msg: str, fields: dict[str, object]) -> None:
+        self.log.info(msg, **fields)
 
     def _wait_ready(self) -> None:
         assert self.loop is not None
@@ -283,7 +279,7 @@ class Daemon:
                     "nmt state",
                     loop_time_s=t_s,
                     node=node,
-                    state=NMT_NAMES.get(int(b), f"0x{int(b):02X}"),
+                    state=nmt_state_name(int(b)) or f"0x{int(b):02X}",
                 )
             elif kind == L.EV_GAIT_CYCLE:
                 self.log.info(
@@ -377,8 +373,8 @@ class Daemon:
             "gait_cycles_total": int(st[L.ST_GAIT_CYCLES_TOTAL]),
             "drive_state": DRIVE_STATE_NAMES[drive_state] if 0 <= drive_state < 9 else None,
             "statusword": f"0x{int(st[L.ST_STATUSWORD]):04X}",
-            "drive_nmt": NMT_NAMES.get(int(st[L.ST_DRIVE_NMT])),
-            "sensor_nmt": NMT_NAMES.get(int(st[L.ST_SENSOR_NMT])),
+            "drive_nmt": nmt_state_name(int(st[L.ST_DRIVE_NMT])),
+            "sensor_nmt": nmt_state_name(int(st[L.ST_SENSOR_NMT])),
             "emcy_count": int(st[L.ST_EMCY_COUNT]),
             "malformed_frames": int(st[L.ST_MALFORMED_FRAMES]),
             "saturated_cycles": int(st[L.ST_SATURATED_CYCLES]),
@@ -402,11 +398,10 @@ class Daemon:
         if self.loop is not None:
             self._pump_events()
             try:
-                bus = open_bus(self.bus_spec)
-                network = canopen.Network(bus)
+                network = canopen.Network(open_bus(self.bus_spec))
                 network.connect()
                 try:
-                    network.nmt.send_command(0x80)  # all nodes: enter pre-operational
+                    Bringup(network, self.cfg, self._log_step).stop_nodes()
                 finally:
                     network.disconnect()
             except Exception as exc:
