@@ -44,8 +44,8 @@ from bench_loop import run_bare  # noqa: E402
 
 from kneectl.bus.spec import BusSpec  # noqa: E402
 from kneectl.config import default_config_path, edited_yaml  # noqa: E402
-from kneectl.daemon import layout as L  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
+from kneectl.daemon.layout import State  # noqa: E402
 from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
 
 RSS_LIMIT_MB = 1.0
@@ -240,7 +240,7 @@ def main() -> int:
         )
         rows = len(t_s)
         sync_s = t_s + sync_late_us * 1e-6
-        running = state == L.S_RUNNING
+        running = state == State.RUNNING
         z1_running = np.abs(z1_deg[running])
         per_cycle = tracking_per_cycle(samples)
         over_1_deg = excursions(t_s, running, np.abs(z1_deg), missing, sync_late_us)

@@ -19,6 +19,11 @@ other side reads it. No lock is shared with the cycle.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+from enum import IntEnum
+
+import numpy as np
+
 # --- loop parameters (float64 vector lp) ------------------------------------------------------
 LP_PERIOD_NS = 0
 LP_RX_WINDOW_NS = 1  # after SYNC, how long the cycle waits for this cycle's TPDOs
@@ -68,62 +73,78 @@ MB_RESULT = 6  # RESULT_* of the last command taken
 MB_STOP_LOOP = 7  # 1.0: leave the loop at once (after the drive is torque-free, see loop)
 MB_SIZE = 8
 
-CMD_NONE = 0
-CMD_ENABLE = 1
-CMD_DISABLE = 2
-CMD_GAIT = 3  # ARG0 cycle_s, ARG1 cycles
-CMD_JOG = 4  # ARG0 target rad, ARG1 speed rad/s
-CMD_STOP = 5
-CMD_RESET = 6
-CMD_SHUTDOWN = 7  # safe stop, then leave the loop
-
-COMMAND_NAMES = {
-    CMD_ENABLE: "enable",
-    CMD_DISABLE: "disable",
-    CMD_GAIT: "gait",
-    CMD_JOG: "jog",
-    CMD_STOP: "stop",
-    CMD_RESET: "reset",
-    CMD_SHUTDOWN: "shutdown",
-}
-
 RESULT_ACCEPTED = 1
 RESULT_REFUSED_STATE = 2  # not allowed in the state the cycle was in when it took it
-RESULT_REFUSED_ARGUMENT = 3
 
-# --- daemon states ---------------------------------------------------------------------------
-S_STARTING = 0  # walking the drive to SWITCHED ON
-S_READY = 1  # switched on, no torque
-S_ENABLING = 2
-S_ENABLED = 3  # operation enabled, holding
-S_RUNNING = 4  # gait or jog
-S_STOPPING = 5  # a smooth stop to a hold
-S_DISABLING = 6
-S_FAULT = 7
-S_RESETTING = 8
-S_SHUTTING_DOWN = 9
-S_STOPPED = 10  # the loop has ended
 
-STATE_NAMES = (
-    "STARTING",
-    "READY",
-    "ENABLING",
-    "ENABLED",
-    "RUNNING",
-    "STOPPING",
-    "DISABLING",
-    "FAULT",
-    "RESETTING",
-    "SHUTTING_DOWN",
-    "STOPPED",
-)
-TORQUE_STATES = (S_ENABLED, S_RUNNING, S_STOPPING)
+class State(IntEnum):
+    """The daemon's states (docs/daemon.md)."""
 
-# motion of a RUNNING state
-M_NONE = 0
-M_JOG = 1
-M_APPROACH = 2  # jogging to the gait's entry angle
-M_GAIT = 3
+    STARTING = 0  # walking the drive to SWITCHED ON
+    READY = 1  # switched on, no torque
+    ENABLING = 2
+    ENABLED = 3  # operation enabled, holding
+    RUNNING = 4  # gait or jog
+    STOPPING = 5  # a smooth stop to a hold
+    DISABLING = 6
+    FAULT = 7
+    RESETTING = 8
+    SHUTTING_DOWN = 9
+    STOPPED = 10  # the loop has ended
+
+
+STATE_NAMES = tuple(s.name for s in State)
+TORQUE_STATES = (State.ENABLED, State.RUNNING, State.STOPPING)
+
+
+def state_mask(states: Iterable[State]) -> int:
+    """Bit s set for each state s: what the cycle tests with ``(mask >> state) & 1``."""
+    return sum(1 << s for s in set(states))
+
+
+TORQUE_STATE_MASK = state_mask(TORQUE_STATES)
+
+
+class Command(IntEnum):
+    NONE = 0
+    ENABLE = 1
+    DISABLE = 2
+    GAIT = 3  # arg0 cycle_s, arg1 cycles
+    JOG = 4  # arg0 target rad, arg1 speed rad/s
+    STOP = 5
+    RESET = 6
+    SHUTDOWN = 7  # the daemon's own (SIGTERM): safe stop, then leave the loop
+
+
+# Which command the cycle takes in which state: the one table. The cycle checks against it
+# when it takes a command (it alone knows the state for sure); the control socket refuses
+# from it beforehand with the allowed states in the message.
+ALLOWED_IN: dict[Command, tuple[State, ...]] = {
+    Command.ENABLE: (State.READY,),
+    Command.DISABLE: (State.ENABLING, State.ENABLED, State.RUNNING, State.STOPPING),
+    Command.GAIT: (State.ENABLED,),
+    Command.JOG: (State.ENABLED,),
+    Command.STOP: (State.RUNNING,),
+    Command.RESET: (State.FAULT,),
+    Command.SHUTDOWN: tuple(State),
+}
+COMMAND_NAMES: dict[int, str] = {c: c.name.lower() for c in ALLOWED_IN}
+SOCKET_COMMANDS = {c.name.lower(): c for c in ALLOWED_IN if c != Command.SHUTDOWN}
+ALLOWED_MASKS = np.array([state_mask(ALLOWED_IN.get(c, ())) for c in Command], np.int64)
+
+
+class Motion(IntEnum):
+    """What a RUNNING (or STOPPING) state is doing."""
+
+    NONE = 0
+    JOG = 1
+    APPROACH = 2  # jogging to the gait's entry angle
+    GAIT = 3
+
+
+MOTION_NAMES: dict[int, str | None] = {
+    m: (m.name.lower() if m != Motion.NONE else None) for m in Motion
+}
 
 # --- status (float64, seqlock) -----------------------------------------------------------------
 ST_SEQ = 0
@@ -197,10 +218,15 @@ TEL_SIZE = len(TELEMETRY_COLUMNS)
 # --- events (float64 rows: time, kind, a, b, c, d) ----------------------------------------------
 EV_T, EV_KIND, EV_A, EV_B, EV_C, EV_D = range(6)
 EV_SIZE = 6
-EV_STATE = 1  # a: old state, b: new state
-EV_FAULT = 2  # a: fault code, b: value, c: error code
-EV_COMMAND = 3  # a: command, b: result, c: state when taken
-EV_EMCY = 4  # a: node, b: code, c: raw bytes 0-3, d: raw bytes 4-7 (little-endian)
-EV_NMT = 5  # a: node, b: heartbeat state byte
-EV_GAIT_CYCLE = 6  # a: cycle index (1-based), b: max |z1| rad in it
-EV_MOTION_DONE = 7  # a: motion kind, b: final |e| rad
+
+
+class Event(IntEnum):
+    """The kinds of event rows."""
+
+    STATE = 1  # a: old state, b: new state
+    FAULT = 2  # a: fault code, b: value, c: error code
+    COMMAND = 3  # a: command, b: result, c: state after taking it
+    EMCY = 4  # a: node, b: code, c: raw bytes 0-3, d: raw bytes 4-7 (little-endian)
+    NMT = 5  # a: node, b: heartbeat state byte
+    GAIT_CYCLE = 6  # a: cycle index (1-based), b: max |z1| rad in it
+    MOTION_DONE = 7  # a: motion kind, b: final |e| rad

@@ -39,6 +39,15 @@ from kneectl.control.trajectory import (
 )
 from kneectl.daemon import layout as L
 from kneectl.daemon import safety as S
+from kneectl.daemon.layout import (
+    ALLOWED_MASKS,
+    TORQUE_STATE_MASK,
+    Command,
+    Event,
+    Motion,
+    State,
+)
+from kneectl.daemon.safety import Fault
 
 __all__ = ["RX_SIZE", "run_loop"]
 
@@ -91,11 +100,11 @@ def _push_event(  # pragma: no cover - jitted
         return
     row = events[head[0] % capacity]
     row[L.EV_T] = t_s
-    row[L.EV_KIND] = kind
-    row[L.EV_A] = a
-    row[L.EV_B] = b
-    row[L.EV_C] = c
-    row[L.EV_D] = d
+    row[L.EV_KIND] = kind + 0  # + 0: an IntEnum member as an int (numba casts no enum to float)
+    row[L.EV_A] = a + 0
+    row[L.EV_B] = b + 0
+    row[L.EV_C] = c + 0
+    row[L.EV_D] = d + 0
     head[0] += 1
 
 
@@ -157,7 +166,7 @@ def _dispatch(  # pragma: no cover - jitted
         slot = RX_DRIVE_NMT if from_drive else RX_SENSOR_NMT
         if state != rx[slot]:
             _push_event(
-                events, events_head, st, t_s, L.EV_NMT, cob - bl.HEARTBEAT_BASE, state, 0.0, 0.0
+                events, events_head, st, t_s, Event.NMT, cob - bl.HEARTBEAT_BASE, state, 0.0, 0.0
             )
         rx[slot] = state
         rx[RX_DRIVE_HB_NS if from_drive else RX_SENSOR_HB_NS] = now
@@ -170,7 +179,7 @@ def _dispatch(  # pragma: no cover - jitted
         hi = fr.frame_u32(frame, 4)
         rx[RX_EMCY_COUNT] += 1
         rx[RX_LAST_EMCY] = code
-        _push_event(events, events_head, st, t_s, L.EV_EMCY, cob - bl.EMCY_BASE, code, lo, hi)
+        _push_event(events, events_head, st, t_s, Event.EMCY, cob - bl.EMCY_BASE, code, lo, hi)
         if code != 0:  # 0x0000: error reset / no error
             rx[RX_DRIVE_EMCY if cob == bl.EMCY_BASE + drive else RX_SENSOR_EMCY] = code
 
@@ -243,17 +252,15 @@ def _sensor_angle_rad(lp: np.ndarray, counts: int) -> float:  # pragma: no cover
 
 @njit(cache=True, nogil=True)
 def _command_allowed(cmd: int, state: int) -> bool:  # pragma: no cover - jitted
-    if cmd == L.CMD_ENABLE:
-        return state == L.S_READY
-    if cmd == L.CMD_DISABLE:
-        return state in (L.S_ENABLING, L.S_ENABLED, L.S_RUNNING, L.S_STOPPING)
-    if cmd in (L.CMD_GAIT, L.CMD_JOG):
-        return state == L.S_ENABLED
-    if cmd == L.CMD_STOP:
-        return state == L.S_RUNNING
-    if cmd == L.CMD_RESET:
-        return state == L.S_FAULT
-    return cmd == L.CMD_SHUTDOWN
+    """The table layout.ALLOWED_IN, as the cycle reads it."""
+    if cmd < 0 or cmd >= len(ALLOWED_MASKS):
+        return False
+    return bool((ALLOWED_MASKS[cmd] >> state) & 1)
+
+
+@njit(cache=True, nogil=True)
+def _is_torque_state(state: int) -> bool:  # pragma: no cover - jitted
+    return bool((TORQUE_STATE_MASK >> state) & 1)
 
 
 @njit(cache=True, nogil=True)
@@ -310,8 +317,8 @@ def run_loop(
     rx[RX_SENSOR_EMCY] = -1
     rx[RX_SEEN] = 0
 
-    state = L.S_STARTING
-    motion = L.M_NONE
+    state: int = State.STARTING + 0  # + 0: ints, not enum members (they go into float slots)
+    motion: int = Motion.NONE + 0
     state_cycles = 0  # cycles in the present state
     fault_phase = 0
     missing_drive = 0
@@ -386,13 +393,13 @@ def run_loop(
         if got & GOT_SENSOR:
             angle = _sensor_angle_rad(lp, rx[RX_SENSOR_COUNTS])
             missing_sensor = 0
-        elif rx[RX_SEEN] & GOT_SENSOR or state != L.S_STARTING:
+        elif rx[RX_SEEN] & GOT_SENSOR or state != State.STARTING:
             missing_sensor += 1
         if got & GOT_TPDO2:
             velocity = rx[RX_VELOCITY] * lp[L.LP_VELOCITY_RAD_S_PER_UNIT]
         if (got & (GOT_TPDO1 | GOT_TPDO2)) == (GOT_TPDO1 | GOT_TPDO2):
             missing_drive = 0
-        elif rx[RX_SEEN] & (GOT_TPDO1 | GOT_TPDO2) or state != L.S_STARTING:
+        elif rx[RX_SEEN] & (GOT_TPDO1 | GOT_TPDO2) or state != State.STARTING:
             missing_drive += 1
         statusword = int(rx[RX_STATUSWORD])
         drive_state = C.decode_state(statusword)
@@ -421,22 +428,22 @@ def run_loop(
             cmd = int(mb[L.MB_CMD])
             result = L.RESULT_ACCEPTED if _command_allowed(cmd, state) else L.RESULT_REFUSED_STATE
             if result == L.RESULT_ACCEPTED:
-                if cmd == L.CMD_ENABLE:
-                    state = L.S_ENABLING
+                if cmd == Command.ENABLE:
+                    state = State.ENABLING
                     state_cycles = 0
-                elif cmd == L.CMD_DISABLE:
-                    state = L.S_DISABLING
+                elif cmd == Command.DISABLE:
+                    state = State.DISABLING
                     state_cycles = 0
-                    motion = L.M_NONE
-                elif cmd == L.CMD_JOG:
+                    motion = Motion.NONE
+                elif cmd == Command.JOG:
                     target = mb[L.MB_ARG0]
                     start = out[K.O_X1D]
                     duration = minimum_jerk_time_s(target - start, mb[L.MB_ARG1], 0.2)
                     write_quintic(traj, t_s, duration, start, target, 0.0, 0.0)
                     motion_end_s = t_s + duration
-                    state = L.S_RUNNING
-                    motion = L.M_JOG
-                elif cmd == L.CMD_GAIT:
+                    state = State.RUNNING
+                    motion = Motion.JOG
+                elif cmd == Command.GAIT:
                     gait_cmd_cycle_s = mb[L.MB_ARG0]
                     gait_cmd_cycles = int(mb[L.MB_ARG1])
                     target = lp[L.LP_GAIT_ENTRY_RAD]
@@ -446,14 +453,14 @@ def run_loop(
                     )
                     write_quintic(traj, t_s, duration, start, target, 0.0, 0.0)
                     motion_end_s = t_s + duration
-                    state = L.S_RUNNING
-                    motion = L.M_APPROACH
+                    state = State.RUNNING
+                    motion = Motion.APPROACH
                     gait_done = 0
                     st[L.ST_GAIT_CYCLES_DONE] = 0.0
                     st[L.ST_GAIT_CYCLES_TOTAL] = gait_cmd_cycles
-                elif cmd == L.CMD_STOP:
-                    state = L.S_STOPPING
-                    motion = L.M_NONE
+                elif cmd == Command.STOP:
+                    state = State.STOPPING
+                    motion = Motion.NONE
                     x0 = out[K.O_X1D]
                     v0 = out[K.O_DX1D]
                     a0 = out[K.O_DDX1D]
@@ -462,8 +469,8 @@ def run_loop(
                     target = min(max(target, lp[L.LP_SOFT_MIN_RAD]), lp[L.LP_SOFT_MAX_RAD])
                     write_quintic(traj, t_s, duration, x0, target, v0, a0)
                     motion_end_s = t_s + duration
-                elif cmd == L.CMD_RESET:
-                    state = L.S_RESETTING
+                elif cmd == Command.RESET:
+                    state = State.RESETTING
                     state_cycles = 0
                     reset_step = 0
                     st[L.ST_FAULT_CODE] = 0.0
@@ -477,105 +484,105 @@ def run_loop(
                     encoder_ref_set = False
                     rx[RX_DRIVE_HB_NS] = now
                     rx[RX_SENSOR_HB_NS] = now
-                elif cmd == L.CMD_SHUTDOWN:
-                    state = L.S_SHUTTING_DOWN
+                elif cmd == Command.SHUTDOWN:
+                    state = State.SHUTTING_DOWN
                     state_cycles = 0
-                    motion = L.M_NONE
+                    motion = Motion.NONE
             mb[L.MB_RESULT] = result
             mb[L.MB_ACK_SEQ] = seq
-            _push_event(events, events_head, st, t_s, L.EV_COMMAND, cmd, result, state, 0.0)
+            _push_event(events, events_head, st, t_s, Event.COMMAND, cmd, result, state, 0.0)
 
         # 4c. safety (BRIEF §4): the first violation latches a fault
-        fault = S.F_NONE
+        fault: int = Fault.NONE + 0
         fault_value = 0.0
         error_code = 0
-        if state != L.S_FAULT and state != L.S_SHUTTING_DOWN:
+        if state != State.FAULT and state != State.SHUTTING_DOWN:
             if rx[RX_DRIVE_EMCY] > 0:
-                fault = S.F_DRIVE_EMCY
+                fault = Fault.DRIVE_EMCY
                 error_code = int(rx[RX_DRIVE_EMCY])
                 fault_value = error_code
             elif rx[RX_SENSOR_EMCY] > 0:
-                fault = S.F_SENSOR_EMCY
+                fault = Fault.SENSOR_EMCY
                 error_code = int(rx[RX_SENSOR_EMCY])
                 fault_value = error_code
-            elif (got & GOT_TPDO1) and (statusword & C.SW_FAULT_BIT) and state != L.S_RESETTING:
-                fault = S.F_DRIVE_FAULT
+            elif (got & GOT_TPDO1) and (statusword & C.SW_FAULT_BIT) and state != State.RESETTING:
+                fault = Fault.DRIVE_FAULT
                 fault_value = statusword
                 error_code = int(rx[RX_LAST_EMCY])
             elif missing_drive >= pdo_limit:
-                fault = S.F_DRIVE_PDO_MISSING
+                fault = Fault.DRIVE_PDO_MISSING
                 fault_value = missing_drive
             elif missing_sensor >= pdo_limit:
-                fault = S.F_SENSOR_PDO_MISSING
+                fault = Fault.SENSOR_PDO_MISSING
                 fault_value = missing_sensor
             elif (
                 now - rx[RX_DRIVE_HB_NS]
                 > lp[L.LP_HEARTBEAT_LOST_PERIODS] * lp[L.LP_DRIVE_HEARTBEAT_NS]
             ):
-                fault = S.F_DRIVE_HEARTBEAT_LOST
+                fault = Fault.DRIVE_HEARTBEAT_LOST
                 fault_value = (now - rx[RX_DRIVE_HB_NS]) * 1e-6
             elif (
                 now - rx[RX_SENSOR_HB_NS]
                 > lp[L.LP_HEARTBEAT_LOST_PERIODS] * lp[L.LP_SENSOR_HEARTBEAT_NS]
             ):
-                fault = S.F_SENSOR_HEARTBEAT_LOST
+                fault = Fault.SENSOR_HEARTBEAT_LOST
                 fault_value = (now - rx[RX_SENSOR_HB_NS]) * 1e-6
             elif (seen_operational & 1) and rx[RX_DRIVE_NMT] != NmtState.OPERATIONAL:
-                fault = S.F_DRIVE_NMT_STATE
+                fault = Fault.DRIVE_NMT_STATE
                 fault_value = rx[RX_DRIVE_NMT]
             elif (seen_operational & 2) and rx[RX_SENSOR_NMT] != NmtState.OPERATIONAL:
-                fault = S.F_SENSOR_NMT_STATE
+                fault = Fault.SENSOR_NMT_STATE
                 fault_value = rx[RX_SENSOR_NMT]
             elif overrun_streak >= overrun_limit:
-                fault = S.F_LOOP_OVERRUNS
+                fault = Fault.LOOP_OVERRUNS
                 fault_value = overrun_streak
             elif send_errors >= pdo_limit:
-                fault = S.F_BUS_SEND_FAILED
+                fault = Fault.BUS_SEND_FAILED
                 fault_value = send_errors
             elif rx[RX_SEEN] & GOT_SENSOR:
                 fault, fault_value = S.check_motion(lp, angle, velocity, confirmed_disagreement)
-            if fault == S.F_NONE and state in L.TORQUE_STATES:
+            if fault == Fault.NONE and _is_torque_state(state):
                 z1_now = abs(out[K.O_Z1])
                 if z1_now > lp[L.LP_TRACKING_ERROR_RAD]:
-                    fault = S.F_TRACKING_ERROR
+                    fault = Fault.TRACKING_ERROR
                     fault_value = math.degrees(z1_now)
             if (
-                fault == S.F_NONE
-                and state in L.TORQUE_STATES
+                fault == Fault.NONE
+                and _is_torque_state(state)
                 and state_cycles > 2
                 and (got & GOT_TPDO1)
                 and drive_state != C.OPERATION_ENABLED
             ):
-                fault = S.F_DRIVE_LEFT_OPERATION
+                fault = Fault.DRIVE_LEFT_OPERATION
                 fault_value = statusword
                 error_code = int(rx[RX_LAST_EMCY])
-            if fault == S.F_NONE and state in (
-                L.S_STARTING,
-                L.S_ENABLING,
-                L.S_DISABLING,
-                L.S_RESETTING,
+            if fault == Fault.NONE and state in (
+                State.STARTING,
+                State.ENABLING,
+                State.DISABLING,
+                State.RESETTING,
             ):
                 limit = timeout_cycles * (
-                    START_TIMEOUT_CYCLES_FACTOR if state == L.S_STARTING else 1
+                    START_TIMEOUT_CYCLES_FACTOR if state == State.STARTING else 1
                 )
                 if state_cycles > limit:
                     if (rx[RX_SEEN] & GOT_TPDO1) == 0:
-                        fault = S.F_DRIVE_PDO_MISSING
+                        fault = Fault.DRIVE_PDO_MISSING
                         fault_value = state_cycles
                     elif (rx[RX_SEEN] & GOT_SENSOR) == 0:
-                        fault = S.F_SENSOR_PDO_MISSING
+                        fault = Fault.SENSOR_PDO_MISSING
                         fault_value = state_cycles
                     else:
-                        fault = S.F_DRIVE_STATE_TIMEOUT
+                        fault = Fault.DRIVE_STATE_TIMEOUT
                         fault_value = statusword
-        if fault != S.F_NONE:
+        if fault != Fault.NONE:
             _push_event(
-                events, events_head, st, t_s, L.EV_FAULT, fault, fault_value, error_code, 0.0
+                events, events_head, st, t_s, Event.FAULT, fault, fault_value, error_code, 0.0
             )
-            state = L.S_FAULT
+            state = State.FAULT
             state_cycles = 0
             fault_phase = 0
-            motion = L.M_NONE
+            motion = Motion.NONE
             st[L.ST_FAULT_CODE] = fault
             st[L.ST_FAULT_VALUE] = fault_value
             st[L.ST_FAULT_ERROR_CODE] = error_code
@@ -586,7 +593,7 @@ def run_loop(
         # 4d. the state machine: controlword, torque, trajectory
         controlword = C.CW_SWITCH_ON
         torque_on = False
-        if state == L.S_STARTING:
+        if state == State.STARTING:
             if (rx[RX_SEEN] & GOT_TPDO1) == 0 or drive_state == C.FAULT:
                 controlword = C.CW_DISABLE_VOLTAGE
             elif drive_state in (C.SWITCH_ON_DISABLED, C.NOT_READY):
@@ -594,12 +601,12 @@ def run_loop(
             elif drive_state == C.READY_TO_SWITCH_ON:
                 controlword = C.CW_SWITCH_ON
             elif drive_state == C.SWITCHED_ON and (seen_operational & 3) == 3:
-                state = L.S_READY
+                state = State.READY
             elif drive_state == C.OPERATION_ENABLED:
                 controlword = C.CW_SWITCH_ON  # disable operation: no torque until enabled
-        elif state == L.S_READY:
+        elif state == State.READY:
             controlword = C.CW_SWITCH_ON
-        elif state == L.S_ENABLING:
+        elif state == State.ENABLING:
             controlword = C.CW_ENABLE_OPERATION
             if drive_state == C.OPERATION_ENABLED:
                 K.reset_controller(cstate, w)
@@ -608,15 +615,15 @@ def run_loop(
                 out[K.O_DX1D] = 0.0
                 out[K.O_DDX1D] = 0.0
                 target = angle
-                state = L.S_ENABLED
-        elif state in L.TORQUE_STATES:
+                state = State.ENABLED
+        elif _is_torque_state(state):
             controlword = C.CW_ENABLE_OPERATION
             torque_on = True
-        elif state == L.S_DISABLING:
+        elif state == State.DISABLING:
             controlword = C.CW_SWITCH_ON
             if drive_state == C.SWITCHED_ON:
-                state = L.S_READY
-        elif state == L.S_FAULT:
+                state = State.READY
+        elif state == State.FAULT:
             # quick stop first, then take the voltage away (torque off) once it is stopped
             if fault_phase == 0:
                 controlword = C.CW_QUICK_STOP
@@ -627,7 +634,7 @@ def run_loop(
                     fault_phase = 1
             if fault_phase == 1:
                 controlword = C.CW_DISABLE_VOLTAGE
-        elif state == L.S_RESETTING:
+        elif state == State.RESETTING:
             if reset_step == 0:
                 controlword = C.CW_DISABLE_VOLTAGE  # bit 7 low before the rising edge
                 reset_step = 1
@@ -642,17 +649,17 @@ def run_loop(
                 controlword = C.CW_SWITCH_ON
             elif drive_state == C.SWITCHED_ON:
                 controlword = C.CW_SWITCH_ON
-                state = L.S_READY
+                state = State.READY
             else:
                 controlword = C.CW_DISABLE_VOLTAGE
-        elif state == L.S_SHUTTING_DOWN:
+        elif state == State.SHUTTING_DOWN:
             controlword = C.CW_SHUTDOWN
             if drive_state != C.OPERATION_ENABLED or state_cycles > timeout_cycles:
-                state = L.S_STOPPED
+                state = State.STOPPED
 
         # motions: their ends, and the gait's cycles
-        if state == L.S_RUNNING and motion == L.M_APPROACH and t_s >= motion_end_s:
-            motion = L.M_GAIT
+        if state == State.RUNNING and motion == Motion.APPROACH and t_s >= motion_end_s:
+            motion = Motion.GAIT
             gait_cycle_s = gait_cmd_cycle_s
             gait_cycles = gait_cmd_cycles
             gait_start_s = t_s
@@ -660,7 +667,7 @@ def run_loop(
             write_gait(traj, gait_template, t_s - phase_t, gait_cycle_s)
             motion_end_s = t_s + gait_cycles * gait_cycle_s
             track_now = 0.0
-        if state == L.S_RUNNING and motion == L.M_GAIT:
+        if state == State.RUNNING and motion == Motion.GAIT:
             done = int((t_s - gait_start_s) / gait_cycle_s)
             if t_s >= motion_end_s:
                 done = gait_cycles  # the last cycle ends with the motion, rounding or not
@@ -668,36 +675,37 @@ def run_loop(
                 gait_done = done
                 track_last = track_now
                 _push_event(
-                    events, events_head, st, t_s, L.EV_GAIT_CYCLE, gait_done, track_now, 0.0, 0.0
+                    events, events_head, st, t_s, Event.GAIT_CYCLE, gait_done, track_now, 0.0, 0.0
                 )
                 track_now = 0.0
                 st[L.ST_GAIT_CYCLES_DONE] = gait_done
             if t_s >= motion_end_s:
                 target = lp[L.LP_GAIT_ENTRY_RAD]
                 write_hold(traj, target)
-                motion = L.M_NONE
-                state = L.S_ENABLED
+                motion = Motion.NONE
+                state = State.ENABLED
                 _push_event(
                     events,
                     events_head,
                     st,
                     t_s,
-                    L.EV_MOTION_DONE,
-                    L.M_GAIT,
+                    Event.MOTION_DONE,
+                    Motion.GAIT,
                     abs(out[K.O_Z1]),
                     0.0,
                     0.0,
                 )
-        if state == L.S_RUNNING and motion == L.M_JOG and t_s >= motion_end_s:
+        if state == State.RUNNING and motion == Motion.JOG and t_s >= motion_end_s:
             write_hold(traj, target)
-            motion = L.M_NONE
-            state = L.S_ENABLED
+            motion = Motion.NONE
+            state = State.ENABLED
+            final_error = abs(out[K.O_Z1])
             _push_event(
-                events, events_head, st, t_s, L.EV_MOTION_DONE, L.M_JOG, abs(out[K.O_Z1]), 0.0, 0.0
+                events, events_head, st, t_s, Event.MOTION_DONE, Motion.JOG, final_error, 0.0, 0.0
             )
-        if state == L.S_STOPPING and t_s >= motion_end_s:
+        if state == State.STOPPING and t_s >= motion_end_s:
             write_hold(traj, target)
-            state = L.S_ENABLED
+            state = State.ENABLED
 
         # 4e. control, on this SYNC's readings only. In a cycle without them (a PDO missing:
         # the third in a row faults) the previous torque is held and nothing adapts: the
@@ -705,7 +713,7 @@ def run_loop(
         # controller would drive into it (a soak's 80 ms stall: -60 N·m on 8.6° of stale
         # error, docs/reliability.md). So is a cycle whose two angles disagree (4a): one of
         # them is wrong, and which is not known
-        if torque_on and state in L.TORQUE_STATES:
+        if torque_on and _is_torque_state(state):
             if (got & GOT_CONTROL_INPUTS) != GOT_CONTROL_INPUTS or disagreement_run > 0:
                 held_cycles += 1  # u and z1 stay the last cycle's
                 evaluate(traj, t_s, out)  # the desired angle in telemetry and status moves on
@@ -718,7 +726,7 @@ def run_loop(
                 z1 = out[K.O_Z1]
                 if out[K.O_SATURATED] != 0.0:
                     saturated_cycles += 1
-                if motion == L.M_GAIT and abs(z1) > track_now:
+                if motion == Motion.GAIT and abs(z1) > track_now:
                     track_now = abs(z1)
         else:
             u = 0.0
@@ -747,7 +755,7 @@ def run_loop(
             overrun_streak = 0
             st[L.ST_LAST_CYCLE_OK_NS] = rpdo_ns
         if old_state != state:
-            _push_event(events, events_head, st, t_s, L.EV_STATE, old_state, state, 0.0, 0.0)
+            _push_event(events, events_head, st, t_s, Event.STATE, old_state, state, 0.0, 0.0)
             state_cycles = 0
         else:
             state_cycles += 1
@@ -810,14 +818,14 @@ def run_loop(
         st[L.ST_BUS_ERROR_FRAMES] = rx[RX_BUS_ERRORS]
         st[L.ST_SEQ] += 1.0  # even: consistent
 
-        if mb[L.MB_STOP_LOOP] != 0.0 and state != L.S_STOPPED:
+        if mb[L.MB_STOP_LOOP] != 0.0 and state != State.STOPPED:
             # told to leave at once: never leave the drive with torque on
             fr.write_field(txdata, bl.CONTROLWORD, C.CW_QUICK_STOP)
             fr.write_field(txdata, bl.TARGET_TORQUE, 0)
             _send(lp, addr, txbuf, txdata, rpdo1_cob, bl.DRIVE_RPDO1_DLC)
-        if state == L.S_STOPPED or mb[L.MB_STOP_LOOP] != 0.0:
+        if state == State.STOPPED or mb[L.MB_STOP_LOOP] != 0.0:
             st[L.ST_SEQ] += 1.0
-            st[L.ST_STATE] = L.S_STOPPED
+            st[L.ST_STATE] = State.STOPPED + 0
             st[L.ST_SEQ] += 1.0
             return cycles
 

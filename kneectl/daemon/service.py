@@ -34,6 +34,15 @@ from kneectl.config import Config
 from kneectl.control.trajectory import gait_cycle_s
 from kneectl.daemon import layout as L
 from kneectl.daemon.engine import ControlLoop
+from kneectl.daemon.layout import (
+    ALLOWED_IN,
+    COMMAND_NAMES,
+    MOTION_NAMES,
+    SOCKET_COMMANDS,
+    Command,
+    Event,
+    State,
+)
 from kneectl.daemon.notify import Notifier
 from kneectl.daemon.protocol import ProtocolError, Request, parse_request, reply_error, reply_ok
 from kneectl.daemon.safety import describe_fault
@@ -46,23 +55,6 @@ __all__ = ["Daemon", "StartupError"]
 EXIT_OK = 0
 EXIT_FAILURE = 1
 
-COMMAND_CODES = {
-    "enable": L.CMD_ENABLE,
-    "disable": L.CMD_DISABLE,
-    "gait": L.CMD_GAIT,
-    "jog": L.CMD_JOG,
-    "stop": L.CMD_STOP,
-    "reset": L.CMD_RESET,
-}
-ALLOWED_IN = {
-    "enable": ("READY",),
-    "disable": ("ENABLING", "ENABLED", "RUNNING", "STOPPING"),
-    "gait": ("ENABLED",),
-    "jog": ("ENABLED",),
-    "stop": ("RUNNING",),
-    "reset": ("FAULT",),
-}
-MOTION_NAMES = {L.M_NONE: None, L.M_JOG: "jog", L.M_APPROACH: "approach", L.M_GAIT: "gait"}
 
 
 class _TolerantListener(can.Listener):
@@ -178,7 +170,7 @@ class Daemon:
         while time.monotonic() < deadline:
             self._pump_events()
             state = int(self.loop.snapshot()[L.ST_STATE])
-            if state in (L.S_READY, L.S_FAULT):
+            if state in (State.READY, State.FAULT):
                 break
             time.sleep(0.01)
         self._pump_events()
@@ -246,22 +238,22 @@ class Daemon:
                 float(row[L.EV_C]),
                 float(row[L.EV_D]),
             )
-            if kind == L.EV_STATE:
+            if kind == Event.STATE:
                 self.log.info(
                     "state", loop_time_s=t_s, old=L.STATE_NAMES[int(a)], new=L.STATE_NAMES[int(b)]
                 )
-            elif kind == L.EV_FAULT:
+            elif kind == Event.FAULT:
                 fault = describe_fault(int(a), b, int(c))
                 self.log.error("fault", loop_time_s=t_s, **fault)
-            elif kind == L.EV_COMMAND:
+            elif kind == Event.COMMAND:
                 self.log.info(
                     "command taken",
                     loop_time_s=t_s,
-                    command=L.COMMAND_NAMES.get(int(a), str(int(a))),
+                    command=COMMAND_NAMES.get(int(a), str(int(a))),
                     accepted=int(b) == L.RESULT_ACCEPTED,
                     state=L.STATE_NAMES[int(c)],
                 )
-            elif kind == L.EV_EMCY:
+            elif kind == Event.EMCY:
                 raw = int(c).to_bytes(4, "little") + int(d).to_bytes(4, "little")
                 node = "drive" if int(a) == self.cfg.bus.drive_node_id else "sensor"
                 self.log.warning(
@@ -273,7 +265,7 @@ class Daemon:
                     meaning=describe_error_code(int(b)),
                     raw=raw.hex(" "),
                 )
-            elif kind == L.EV_NMT:
+            elif kind == Event.NMT:
                 node = "drive" if int(a) == self.cfg.bus.drive_node_id else "sensor"
                 self.log.info(
                     "nmt state",
@@ -281,14 +273,14 @@ class Daemon:
                     node=node,
                     state=nmt_state_name(int(b)) or f"0x{int(b):02X}",
                 )
-            elif kind == L.EV_GAIT_CYCLE:
+            elif kind == Event.GAIT_CYCLE:
                 self.log.info(
                     "gait cycle done",
                     loop_time_s=t_s,
                     cycle=int(a),
                     max_abs_error_deg=round(math.degrees(b), 4),
                 )
-            elif kind == L.EV_MOTION_DONE:
+            elif kind == Event.MOTION_DONE:
                 self.log.info(
                     "motion done",
                     loop_time_s=t_s,
@@ -313,12 +305,13 @@ class Daemon:
         assert self.loop is not None
         if request.cmd == "status":
             return reply_ok({"status": self.status()}, request.id)
+        command = SOCKET_COMMANDS[request.cmd]
+        allowed = [s.name for s in ALLOWED_IN[command]]
         state = self.status()["state"]
-        if state not in ALLOWED_IN[request.cmd]:
+        if state not in allowed:
             return reply_error(
                 "state",
-                f"{request.cmd} is not allowed in {state} (allowed in: "
-                f"{', '.join(ALLOWED_IN[request.cmd])})",
+                f"{request.cmd} is not allowed in {state} (allowed in: {', '.join(allowed)})",
                 request.id,
             )
         args = request.args
@@ -329,7 +322,7 @@ class Daemon:
         elif request.cmd == "jog":
             a0 = math.radians(float(args["target_deg"]))
             a1 = math.radians(float(args["speed_dps"]))
-        result = self.loop.command(COMMAND_CODES[request.cmd], a0, a1)
+        result = self.loop.command(command, a0, a1)
         if not result.accepted:
             now = self.status()["state"]
             kind = "state" if result.result == L.RESULT_REFUSED_STATE else "busy"
@@ -391,7 +384,7 @@ class Daemon:
         """Torque off, nodes to pre-operational, telemetry flushed, socket removed."""
         self.notifier.stopping()
         if self.loop is not None and self.loop.running:
-            self.loop.command(L.CMD_SHUTDOWN, timeout_s=0.5)
+            self.loop.command(Command.SHUTDOWN, timeout_s=0.5)
             if not self.loop.join(1.0 + 2 * self.cfg.daemon.state_timeout_s):
                 self.loop.stop_now()
                 self.loop.join(1.0)

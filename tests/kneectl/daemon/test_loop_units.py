@@ -16,6 +16,8 @@ from kneectl.daemon import layout as L
 from kneectl.daemon import loop as lo
 from kneectl.daemon import safety as S
 from kneectl.daemon.engine import loop_parameters
+from kneectl.daemon.layout import Command, Event, State
+from kneectl.daemon.safety import Fault
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +94,7 @@ def test_emcy_is_pending_with_its_code_and_raw_bytes_in_an_event(lp: np.ndarray)
     d(0x081, bytes([0x10, 0x23, 0x01, 0xAA, 0xBB, 0xCC, 0xDD, 0xEE]))
     assert d.rx[lo.RX_DRIVE_EMCY] == 0x2310
     row = d.events[0]
-    assert row[L.EV_KIND] == L.EV_EMCY and row[L.EV_B] == 0x2310
+    assert row[L.EV_KIND] == Event.EMCY and row[L.EV_B] == 0x2310
     raw = int(row[L.EV_C]).to_bytes(4, "little") + int(row[L.EV_D]).to_bytes(4, "little")
     assert raw == bytes([0x10, 0x23, 0x01, 0xAA, 0xBB, 0xCC, 0xDD, 0xEE])
     d(0x081, bytes(8))  # error reset: no new pending fault
@@ -108,7 +110,7 @@ def test_heartbeat_records_time_and_state_changes(lp: np.ndarray) -> None:
     d(0x701, bytes([0x05]), now=3000)
     assert d.rx[lo.RX_DRIVE_HB_NS] == 3000 and d.rx[lo.RX_DRIVE_NMT] == 0x05
     kinds = [int(r[L.EV_KIND]) for r in d.events[: d.head[0]]]
-    assert kinds == [L.EV_NMT, L.EV_NMT]  # one per change, not per heartbeat
+    assert kinds == [Event.NMT, Event.NMT]  # one per change, not per heartbeat
     d(0x701, bytes([0x05, 0x00]))
     assert d.rx[lo.RX_MALFORMED] == 1
 
@@ -143,13 +145,13 @@ def test_sensor_counts_wrap_into_minus_180_to_180(
 @pytest.mark.parametrize(
     ("cmd", "allowed"),
     [
-        (L.CMD_ENABLE, {L.S_READY}),
-        (L.CMD_DISABLE, {L.S_ENABLING, L.S_ENABLED, L.S_RUNNING, L.S_STOPPING}),
-        (L.CMD_GAIT, {L.S_ENABLED}),
-        (L.CMD_JOG, {L.S_ENABLED}),
-        (L.CMD_STOP, {L.S_RUNNING}),
-        (L.CMD_RESET, {L.S_FAULT}),
-        (L.CMD_SHUTDOWN, set(range(len(L.STATE_NAMES)))),
+        (Command.ENABLE, {State.READY}),
+        (Command.DISABLE, {State.ENABLING, State.ENABLED, State.RUNNING, State.STOPPING}),
+        (Command.GAIT, {State.ENABLED}),
+        (Command.JOG, {State.ENABLED}),
+        (Command.STOP, {State.RUNNING}),
+        (Command.RESET, {State.FAULT}),
+        (Command.SHUTDOWN, set(range(len(L.STATE_NAMES)))),
     ],
 )
 def test_command_rules(cmd: int, allowed: set[int]) -> None:
@@ -157,15 +159,15 @@ def test_command_rules(cmd: int, allowed: set[int]) -> None:
 
 
 def test_motion_checks_in_their_order(lp: np.ndarray) -> None:
-    assert S.check_motion(lp, math.radians(30), 0.0, 0.0) == (S.F_NONE, 0.0)
+    assert S.check_motion(lp, math.radians(30), 0.0, 0.0) == (Fault.NONE, 0.0)
     code, value = S.check_motion(lp, math.radians(66), math.radians(500), 1.0)
-    assert code == S.F_ANGLE_LIMIT and value == pytest.approx(66.0)
+    assert code == Fault.ANGLE_LIMIT and value == pytest.approx(66.0)
     code, value = S.check_motion(lp, math.radians(-6), 0.0, 0.0)
-    assert code == S.F_ANGLE_LIMIT
+    assert code == Fault.ANGLE_LIMIT
     code, value = S.check_motion(lp, 0.5, math.radians(-201), 0.0)
-    assert code == S.F_VELOCITY_LIMIT and value == pytest.approx(-201.0)
+    assert code == Fault.VELOCITY_LIMIT and value == pytest.approx(-201.0)
     code, value = S.check_motion(lp, 0.5, 0.0, math.radians(3.1))
-    assert code == S.F_ENCODER_DISAGREEMENT and value == pytest.approx(3.1)
+    assert code == Fault.ENCODER_DISAGREEMENT and value == pytest.approx(3.1)
 
 
 def test_loop_parameters_follow_the_config(cfg: Config, lp: np.ndarray) -> None:
@@ -180,10 +182,10 @@ def test_loop_parameters_follow_the_config(cfg: Config, lp: np.ndarray) -> None:
 
 
 def test_fault_descriptions_name_reason_value_and_meaning() -> None:
-    d = S.describe_fault(S.F_DRIVE_EMCY, 0x2310, 0x2310)
+    d = S.describe_fault(Fault.DRIVE_EMCY, 0x2310, 0x2310)
     assert d["reason"] == "drive_emcy" and d["code"] == "0x2310"
     assert "over-current" in str(d["text"])
-    d = S.describe_fault(S.F_ANGLE_LIMIT, 70.2, 0)
+    d = S.describe_fault(Fault.ANGLE_LIMIT, 70.2, 0)
     assert d["reason"] == "angle_limit" and "70.2 deg" in str(d["text"]) and d["code"] is None
     assert set(S.REASON_KEYS) == set(S.FAULTS)
 
