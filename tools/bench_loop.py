@@ -236,9 +236,7 @@ def run_daemon(
             daemon.shutdown()
             elapsed = time.monotonic() - t_run
     data = np.genfromtxt(daemon.telemetry.path, delimiter=",", names=True)  # type: ignore[union-attr]
-    from kneectl.daemon import layout as L
-
-    t0, t1 = mark[L.ST_TIME_S], end[L.ST_TIME_S]
+    t0, t1 = mark["timing"]["time_s"], end["timing"]["time_s"]
     window = data[(data["t_s"] >= t0) & (data["t_s"] <= t1)]
     sync_s = window["t_s"] + window["sync_late_us"] * 1e-6
     steps = np.diff(window["cycle"])

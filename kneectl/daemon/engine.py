@@ -20,66 +20,127 @@ import numpy as np
 from kneectl.bus import native
 from kneectl.bus.frames import FRAME_SIZE
 from kneectl.config import Config
-from kneectl.control import kernel as K
-from kneectl.control import trajectory as tr
-from kneectl.daemon import layout as L
-from kneectl.daemon.loop import RX_SIZE, run_loop
+from kneectl.control import trajectory
+from kneectl.control.kernel import ControllerArrays
+from kneectl.daemon.layout import (
+    CHECK_ROW,
+    CYCLE,
+    EVENT,
+    HEAD,
+    MAILBOX,
+    MEASUREMENT,
+    MOTION,
+    OUTPUT,
+    PARAMS,
+    RESULT_ACCEPTED,
+    RX,
+    STATUS,
+    STATUS_PARTS,
+    TELEMETRY,
+    TIMING,
+    Command,
+    Controller,
+    CycleRecords,
+    Io,
+    Ring,
+    Shared,
+)
+from kneectl.daemon.loop import run_loop
+from kneectl.daemon.safety import Check
 
-__all__ = ["CommandResult", "ControlLoop", "loop_parameters"]
+__all__ = ["CommandResult", "ControlLoop", "cycle_records", "loop_parameters"]
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
+EVENT_RING_ROWS = 4096
+MIN_TELEMETRY_ROWS = 1024
 
 
 def loop_parameters(cfg: Config, wire: int, fd: int, addr_len: int) -> np.ndarray:
-    """The lp vector (layout.LP_*) from the config and the cycle's socket."""
+    """The cycle's parameters (one layout.PARAMS record) from the config and its socket."""
     lim = cfg.limits
     drive = cfg.drive
     dm = cfg.daemon
-    period_ns = round(cfg.loop.period_s * 1e9)
-    shape = tr.gait_shape(cfg.trajectory.gait)
-    entry_phase, entry_rad = tr.gait_rest_phase(shape)
-    lp = np.zeros(L.LP_SIZE)
-    lp[L.LP_PERIOD_NS] = period_ns
-    lp[L.LP_RX_WINDOW_NS] = round(dm.rx_window_s * 1e9)
-    lp[L.LP_WIRE] = wire
-    lp[L.LP_FD] = fd
-    lp[L.LP_ADDR_LEN] = addr_len
-    lp[L.LP_DRIVE_ID] = cfg.bus.drive_node_id
-    lp[L.LP_SENSOR_ID] = cfg.bus.sensor_node_id
-    lp[L.LP_MASTER_ID] = cfg.bus.master_node_id
-    lp[L.LP_MASTER_HEARTBEAT_NS] = cfg.bus.heartbeat_period_ms * 1_000_000
-    lp[L.LP_DRIVE_HEARTBEAT_NS] = dm.drive_heartbeat_ms * 1_000_000
-    lp[L.LP_SENSOR_HEARTBEAT_NS] = dm.sensor_heartbeat_ms * 1_000_000
-    lp[L.LP_HEARTBEAT_LOST_PERIODS] = lim.heartbeat_lost_periods
-    lp[L.LP_PDO_MISSING_CYCLES] = lim.pdo_missing_cycles
-    lp[L.LP_ANGLE_MIN_RAD] = math.radians(lim.angle_min_deg)
-    lp[L.LP_ANGLE_MAX_RAD] = math.radians(lim.angle_max_deg)
-    lp[L.LP_VELOCITY_MAX_RAD_S] = math.radians(lim.velocity_max_dps)
-    lp[L.LP_TORQUE_MAX_NM] = lim.torque_max_nm
-    lp[L.LP_NM_PER_PERMILLE] = drive.joint_torque_per_permille_nm
-    lp[L.LP_MAX_PERMILLE] = min(
+    period_s = cfg.loop.period_s
+    entry_phase, entry_rad = trajectory.gait_rest_phase(trajectory.gait_shape(cfg.trajectory.gait))
+    params = np.zeros(1, PARAMS)
+    p = params[0]
+    p["period_ns"] = round(period_s * 1e9)
+    p["rx_window_ns"] = round(dm.rx_window_s * 1e9)
+    p["wire"] = wire
+    p["fd"] = fd
+    p["addr_len"] = addr_len
+    p["drive_id"] = cfg.bus.drive_node_id
+    p["sensor_id"] = cfg.bus.sensor_node_id
+    p["master_id"] = cfg.bus.master_node_id
+    p["master_heartbeat_ns"] = cfg.bus.heartbeat_period_ms * 1_000_000
+    p["drive_heartbeat_ns"] = dm.drive_heartbeat_ms * 1_000_000
+    p["sensor_heartbeat_ns"] = dm.sensor_heartbeat_ms * 1_000_000
+    p["heartbeat_lost_periods"] = lim.heartbeat_lost_periods
+    p["pdo_missing_cycles"] = lim.pdo_missing_cycles
+    p["angle_min_rad"] = math.radians(lim.angle_min_deg)
+    p["angle_max_rad"] = math.radians(lim.angle_max_deg)
+    p["velocity_max_rad_s"] = math.radians(lim.velocity_max_dps)
+    p["nm_per_permille"] = drive.joint_torque_per_permille_nm
+    p["max_permille"] = min(
         drive.max_torque_permille,
         math.floor(lim.torque_max_nm / drive.joint_torque_per_permille_nm),
     )
-    lp[L.LP_ENCODER_RAD_PER_COUNT] = (
-        2.0 * math.pi / (drive.encoder_counts_per_turn * drive.gear_ratio)
+    p["encoder_rad_per_count"] = 2.0 * math.pi / (drive.encoder_counts_per_turn * drive.gear_ratio)
+    p["velocity_rad_s_per_unit"] = RPM_TO_RAD_S / drive.gear_ratio
+    p["sensor_counts_per_turn"] = cfg.sensor.resolution_counts_per_turn
+    p["sensor_offset_rad"] = math.radians(cfg.sensor.mounting_offset_deg)
+    p["disagreement_rad"] = math.radians(lim.encoder_disagreement_deg)
+    p["disagreement_cycles"] = lim.encoder_disagreement_cycles
+    p["tracking_error_rad"] = math.radians(lim.tracking_error_deg)
+    p["overruns_in_row"] = lim.overruns_in_row
+    p["state_timeout_cycles"] = max(1, round(dm.state_timeout_s / period_s))
+    p["stop_duration_s"] = dm.stop_duration_s
+    p["soft_min_rad"] = math.radians(lim.soft_angle_min_deg)
+    p["soft_max_rad"] = math.radians(lim.soft_angle_max_deg)
+    p["approach_speed_rad_s"] = math.radians(dm.gait_approach_speed_dps)
+    p["gait_entry_phase_rad"] = entry_phase
+    p["gait_entry_rad"] = entry_rad
+    return params
+
+
+def cycle_records() -> CycleRecords:
+    """The cycle's records as a daemon starts: STARTING, nothing heard, no motion."""
+    records = CycleRecords(
+        rx=np.zeros(1, RX),
+        measurement=np.zeros(1, MEASUREMENT),
+        cycle=np.zeros(1, CYCLE),
+        motion=np.zeros(1, MOTION),
+        output=np.zeros(1, OUTPUT),
+        timing=np.zeros(1, TIMING),
+        checks=np.zeros(len(Check), CHECK_ROW),
     )
-    lp[L.LP_VELOCITY_RAD_S_PER_UNIT] = RPM_TO_RAD_S / drive.gear_ratio
-    lp[L.LP_SENSOR_RESOLUTION] = cfg.sensor.resolution_counts_per_turn
-    lp[L.LP_SENSOR_OFFSET_RAD] = math.radians(cfg.sensor.mounting_offset_deg)
-    lp[L.LP_DISAGREEMENT_RAD] = math.radians(lim.encoder_disagreement_deg)
-    lp[L.LP_DISAGREEMENT_CYCLES] = lim.encoder_disagreement_cycles
-    lp[L.LP_TRACKING_ERROR_RAD] = math.radians(lim.tracking_error_deg)
-    lp[L.LP_OVERRUNS_IN_ROW] = lim.overruns_in_row
-    lp[L.LP_STATE_TIMEOUT_CYCLES] = max(1, round(dm.state_timeout_s / cfg.loop.period_s))
-    lp[L.LP_STOP_DURATION_S] = dm.stop_duration_s
-    lp[L.LP_SOFT_MIN_RAD] = math.radians(lim.soft_angle_min_deg)
-    lp[L.LP_SOFT_MAX_RAD] = math.radians(lim.soft_angle_max_deg)
-    lp[L.LP_APPROACH_SPEED_RAD_S] = math.radians(dm.gait_approach_speed_dps)
-    lp[L.LP_GAIT_ENTRY_PHASE] = entry_phase
-    lp[L.LP_GAIT_ENTRY_RAD] = entry_rad
-    lp[L.LP_ARRIVED_RAD] = math.radians(dm.arrived_tolerance_deg)
-    return lp
+    records.motion[0]["gait_cycle_s"] = 1.0
+    records.motion[0]["tracking_last_rad"] = -1.0  # no gait cycle done yet
+    for name in ("drive_nmt", "sensor_nmt", "drive_emcy", "sensor_emcy"):
+        records.rx[0][name] = -1
+    return records
+
+
+def controller_arrays(cfg: Config) -> Controller:
+    """The controller's arrays (kernel.ControllerArrays), a trajectory and the gait's shape."""
+    ctl = ControllerArrays(cfg)
+    gait_template = trajectory.new_trajectory()
+    trajectory.set_gait(gait_template, trajectory.gait_shape(cfg.trajectory.gait), 0.0, 1.0)
+    return Controller(
+        p=ctl.p,
+        traj=trajectory.new_trajectory(),
+        inputs=ctl.inputs,
+        filter_state=ctl.state,
+        w=ctl.w,
+        basis=ctl.basis,
+        out=ctl.out,
+        gait_template=gait_template,
+    )
+
+
+def telemetry_rows(cfg: Config) -> int:
+    """The telemetry ring's length: daemon.telemetry_ring_s of cycles (at least 1024)."""
+    return max(MIN_TELEMETRY_ROWS, round(cfg.daemon.telemetry_ring_s / cfg.loop.period_s))
 
 
 @dataclass(frozen=True)
@@ -105,28 +166,24 @@ class ControlLoop:
     def __init__(self, cfg: Config, sock: native.BusSocket) -> None:
         self.cfg = cfg
         self.sock = sock
-        self.lp = loop_parameters(cfg, sock.wire, sock.fd, sock.addr_len)
-        self.ctl = K.ControllerArrays(cfg)
-        self.traj = tr.new_trajectory()
-        self.gait_template = tr.new_trajectory()
-        tr.set_gait(self.gait_template, tr.gait_shape(cfg.trajectory.gait), 0.0, 1.0)
-        self.mailbox = np.zeros(L.MB_SIZE)
-        self.status = np.zeros(L.ST_SIZE)
-        self.status[L.ST_TRACKING_MAX_LAST_RAD] = -1.0
-        capacity = max(1024, round(cfg.daemon.telemetry_ring_s / cfg.loop.period_s))
-        self.ring = np.zeros((capacity, L.TEL_SIZE))
-        self.ring_head = np.zeros(2, np.int64)  # [written by the cycle, consumed by the writer]
-        self.events = np.zeros((4096, L.EV_SIZE))
-        self.events_head = np.zeros(2, np.int64)
-        self._io = (
-            sock.addr,
-            sock.pollfd,
-            native.receive_buffer(),
-            np.zeros(native.receive_buffer().size, np.uint8),
-            np.zeros(8, np.uint8),
-            np.zeros(FRAME_SIZE, np.int64),
-            np.zeros(native.TS_SIZE, np.int64),
-            np.zeros(RX_SIZE, np.int64),
+        self.params = loop_parameters(cfg, sock.wire, sock.fd, sock.addr_len)
+        self.controller = controller_arrays(cfg)
+        self.records = cycle_records()
+        self.mailbox = np.zeros(1, MAILBOX)
+        self.status = np.zeros(1, STATUS)
+        for part, _fields, _dtype in STATUS_PARTS:  # the records as they start, until a cycle
+            self.status[part] = getattr(self.records, part)
+        self.telemetry = Ring(np.zeros(telemetry_rows(cfg), TELEMETRY), np.zeros(1, HEAD))
+        self.events = Ring(np.zeros(EVENT_RING_ROWS, EVENT), np.zeros(1, HEAD))
+        self.shared = Shared(self.mailbox, self.status, self.telemetry, self.events)
+        self.io = Io(
+            addr=sock.addr,
+            pollfd=sock.pollfd,
+            rxbuf=native.receive_buffer(),
+            txbuf=np.zeros(native.receive_buffer().size, np.uint8),
+            txdata=np.zeros(8, np.uint8),
+            frame=np.zeros(FRAME_SIZE, np.int64),
+            ts=np.zeros(native.TS_SIZE, np.int64),
         )
         self._command_lock = threading.Lock()  # between Python threads only
         self._thread: threading.Thread | None = None
@@ -135,25 +192,7 @@ class ControlLoop:
         self.exit_error: BaseException | None = None
 
     def _args(self) -> tuple[Any, ...]:
-        c = self.ctl
-        return (
-            self.lp,
-            *self._io,
-            c.p,
-            self.traj,
-            c.inputs,
-            c.state,
-            c.w,
-            c.basis,
-            c.out,
-            self.gait_template,
-            self.mailbox,
-            self.status,
-            self.ring,
-            self.ring_head,
-            self.events,
-            self.events_head,
-        )
+        return (self.params, self.io, self.records, self.controller, self.shared)
 
     def compile(self) -> float:
         """Compile the cycle for these arrays without running it; seconds it took."""
@@ -213,65 +252,68 @@ class ControlLoop:
     # --- commands, status, rings ------------------------------------------------------------
 
     def command(
-        self,
-        cmd: int,
-        arg0: float = 0.0,
-        arg1: float = 0.0,
-        arg2: float = 0.0,
-        timeout_s: float = 1.0,
+        self, cmd: Command, arg0: float = 0.0, arg1: float = 0.0, timeout_s: float = 1.0
     ) -> CommandResult:
         """Hand one command to the cycle and wait until it has taken it."""
         with self._command_lock:
-            mb = self.mailbox
-            mb[L.MB_CMD] = cmd
-            mb[L.MB_ARG0] = arg0
-            mb[L.MB_ARG1] = arg1
-            mb[L.MB_ARG2] = arg2
-            seq = mb[L.MB_SEQ] + 1.0
-            mb[L.MB_SEQ] = seq  # last: the cycle takes the command when it sees this change
+            mb = self.mailbox[0]
+            mb["cmd"] = cmd
+            mb["arg0"] = arg0
+            mb["arg1"] = arg1
+            seq = int(mb["seq"]) + 1
+            mb["seq"] = seq  # last: the cycle takes the command when it sees this change
             deadline = time.monotonic() + timeout_s
-            while mb[L.MB_ACK_SEQ] != seq:
+            while mb["ack_seq"] != seq:
                 if not self.running:
                     return CommandResult(False, 0, "the control loop is not running")
                 if time.monotonic() > deadline:
                     return CommandResult(False, 0, "the control loop did not take the command")
                 time.sleep(0.0005)
-            result = int(mb[L.MB_RESULT])
-        if result == L.RESULT_ACCEPTED:
+            result = int(mb["result"])
+        if result == RESULT_ACCEPTED:
             return CommandResult(True, result, "")
         return CommandResult(False, result, "not allowed in this state")
 
     def stop_now(self) -> None:
         """Leave the loop at the end of this cycle (a quick stop goes out first)."""
-        self.mailbox[L.MB_STOP_LOOP] = 1.0
+        self.mailbox[0]["stop_loop"] = 1
 
-    def snapshot(self) -> np.ndarray:
-        """A consistent copy of the status vector (seqlock read)."""
+    def snapshot(self) -> np.void:
+        """A consistent copy of the status record (seqlock read)."""
         st = self.status
         for _ in range(1000):
-            seq0 = st[L.ST_SEQ]
-            if seq0 % 2.0 == 1.0:
+            seq0 = int(st["seq"][0])
+            if seq0 % 2 == 1:
                 time.sleep(0.00002)
                 continue
-            copy = st.copy()
-            if st[L.ST_SEQ] == seq0:
+            copy: np.void = st.copy()[0]
+            if int(st["seq"][0]) == seq0:
                 return copy
-        return st.copy()  # pragma: no cover - the cycle never stalls mid-write this long
+        last: np.void = st.copy()[0]  # pragma: no cover - no cycle stalls mid-write this long
+        return last
 
-    def drain(self, buffer: np.ndarray, head: np.ndarray) -> np.ndarray:
+    def state(self) -> int:
+        """The daemon state (layout.State) of the last cycle."""
+        return int(self.snapshot()["cycle"]["state"])
+
+    @staticmethod
+    def drain(ring: Ring) -> np.ndarray:
         """New rows of a ring (telemetry or events), copied; marks them consumed."""
-        written = int(head[0])
-        consumed = int(head[1])
+        head = ring.head[0]
+        written = int(head["written"])
+        consumed = int(head["consumed"])
         if written == consumed:
-            return buffer[:0].copy()
-        capacity = buffer.shape[0]
-        idx = np.arange(consumed, written) % capacity
-        rows: np.ndarray = buffer[idx].copy()
-        head[1] = written
+            return ring.rows[:0].copy()
+        idx = np.arange(consumed, written) % ring.rows.shape[0]
+        rows: np.ndarray = ring.rows[idx].copy()
+        head["consumed"] = written
         return rows
 
     def drain_telemetry(self) -> np.ndarray:
-        return self.drain(self.ring, self.ring_head)
+        return self.drain(self.telemetry)
 
     def drain_events(self) -> np.ndarray:
-        return self.drain(self.events, self.events_head)
+        return self.drain(self.events)
+
+    def telemetry_drops(self) -> int:
+        return int(self.telemetry.head[0]["dropped"])

@@ -1,8 +1,16 @@
-"""The safety table of BRIEF §4: fault codes, what they mean, and the per-cycle checks.
+"""The safety table of BRIEF §4: fault codes, what they mean, and the cycle's fault check.
 
 Every violation puts the daemon in FAULT (latched, cleared only by ``reset``): the cycle
 commands a quick stop, then disables the drive's voltage (torque off). The fault carries a
-code, the measured value and, for drive and sensor faults, the device's error code.
+code, the measured value, the limit it crossed and, for drive and sensor faults, the
+device's error code.
+
+Two tables: ``FAULT_TABLE`` says what each fault code means; ``CHECKS`` lists the checks in
+their priority order, each with the fault it latches and the daemon states it is checked
+in. The jitted :func:`check_faults` evaluates every check into a row of its own
+(tripped, value, limit, error code) and walks ``CHECKS``'s order: the first tripped row of
+a check that applies in this state is the fault latched. A new check is a row in
+``CHECKS`` and the few lines of :func:`evaluate_checks` that fill its row.
 """
 
 from __future__ import annotations
@@ -14,10 +22,23 @@ from enum import IntEnum
 import numpy as np
 from numba import njit
 
+from kneectl.bus import cia402
 from kneectl.bus.emcy import describe_error_code
-from kneectl.daemon import layout as L
+from kneectl.bus.nmt import NmtState
+from kneectl.daemon.layout import GOT_SENSOR, GOT_TPDO1, Record, State, state_mask
 
-__all__ = ["FAULTS", "FAULT_TABLE", "REASON_KEYS", "Fault", "check_motion", "describe_fault"]
+__all__ = [
+    "CHECKS",
+    "FAULTS",
+    "FAULT_TABLE",
+    "REASON_KEYS",
+    "Check",
+    "Fault",
+    "check_faults",
+    "describe_fault",
+    "evaluate_checks",
+    "first_tripped",
+]
 
 
 class Fault(IntEnum):
@@ -116,9 +137,11 @@ FAULTS: dict[int, tuple[str, str, str]] = {
 REASON_KEYS: dict[int, str] = {row.fault: row.reason for row in FAULT_TABLE}
 
 
-def describe_fault(code: int, value: float, error_code: int) -> dict[str, object]:
+def describe_fault(
+    code: int, value: float, error_code: int, limit: float = math.nan
+) -> dict[str, object]:
     """The fault as the status reply and the log show it."""
-    reason, unit, limit = FAULTS.get(code, ("unknown fault", "", ""))
+    reason, unit, limit_key = FAULTS.get(code, ("unknown fault", "", ""))
     text = reason
     if code in (Fault.DRIVE_EMCY, Fault.SENSOR_EMCY, Fault.DRIVE_FAULT) and error_code:
         text = f"{reason}: {describe_error_code(error_code)}"
@@ -133,20 +156,241 @@ def describe_fault(code: int, value: float, error_code: int) -> dict[str, object
         "text": text,
         "value": value,
         "unit": unit,
-        "limit": limit or None,
+        "limit": limit_key or None,
+        "limit_value": limit if math.isfinite(limit) else None,
         "code": (f"0x{error_code:04X}" if error_code else None),
     }
 
 
+# --- the checks, in priority order ----------------------------------------------------------
+
+
+class Check(IntEnum):
+    """One per row of CHECKS (its row in the check scratch)."""
+
+    DRIVE_EMCY = 0
+    SENSOR_EMCY = 1
+    DRIVE_FAULT_BIT = 2
+    DRIVE_PDO_MISSING = 3
+    SENSOR_PDO_MISSING = 4
+    DRIVE_HEARTBEAT = 5
+    SENSOR_HEARTBEAT = 6
+    DRIVE_NMT = 7
+    SENSOR_NMT = 8
+    OVERRUNS = 9
+    SEND_FAILED = 10
+    ANGLE = 11
+    VELOCITY = 12
+    DISAGREEMENT = 13
+    TRACKING = 14
+    DRIVE_LEFT_OPERATION = 15
+    NO_DRIVE_PDO_YET = 16
+    NO_SENSOR_PDO_YET = 17
+    STATE_TIMEOUT = 18
+
+
+@dataclass(frozen=True, slots=True)
+class CheckRow:
+    check: Check
+    fault: Fault
+    states: tuple[State, ...]  # the daemon states it is checked in
+    trips: str  # what trips it
+
+
+# In FAULT there is nothing more to latch; SHUTTING_DOWN is on its way out.
+CHECKED = tuple(s for s in State if s not in (State.FAULT, State.SHUTTING_DOWN))
+TORQUE = (State.ENABLED, State.RUNNING, State.STOPPING)
+# the states that walk the drive through CiA 402 and wait for it to follow (a timeout)
+WALKING = (State.STARTING, State.ENABLING, State.DISABLING, State.RESETTING)
+START_TIMEOUT_FACTOR = 3  # STARTING may take this many state timeouts
+
+# The priority order: when two rows trip in one cycle, the upper one is latched.
+CHECKS = (
+    CheckRow(Check.DRIVE_EMCY, Fault.DRIVE_EMCY, CHECKED, "an EMCY from the drive, code not 0"),
+    CheckRow(Check.SENSOR_EMCY, Fault.SENSOR_EMCY, CHECKED, "an EMCY from the sensor"),
+    CheckRow(
+        Check.DRIVE_FAULT_BIT,
+        Fault.DRIVE_FAULT,
+        tuple(s for s in CHECKED if s != State.RESETTING),
+        "this SYNC's statusword has the fault bit",
+    ),
+    CheckRow(
+        Check.DRIVE_PDO_MISSING,
+        Fault.DRIVE_PDO_MISSING,
+        CHECKED,
+        "drive TPDO1 or TPDO2 missing pdo_missing_cycles in a row",
+    ),
+    CheckRow(
+        Check.SENSOR_PDO_MISSING,
+        Fault.SENSOR_PDO_MISSING,
+        CHECKED,
+        "sensor TPDO1 missing pdo_missing_cycles in a row",
+    ),
+    CheckRow(
+        Check.DRIVE_HEARTBEAT,
+        Fault.DRIVE_HEARTBEAT_LOST,
+        CHECKED,
+        "no drive heartbeat for heartbeat_lost_periods of its period",
+    ),
+    CheckRow(
+        Check.SENSOR_HEARTBEAT,
+        Fault.SENSOR_HEARTBEAT_LOST,
+        CHECKED,
+        "no sensor heartbeat for heartbeat_lost_periods of its period",
+    ),
+    CheckRow(
+        Check.DRIVE_NMT,
+        Fault.DRIVE_NMT_STATE,
+        CHECKED,
+        "the drive's heartbeat, once OPERATIONAL, says another state",
+    ),
+    CheckRow(
+        Check.SENSOR_NMT,
+        Fault.SENSOR_NMT_STATE,
+        CHECKED,
+        "the sensor's heartbeat, once OPERATIONAL, says another state",
+    ),
+    CheckRow(Check.OVERRUNS, Fault.LOOP_OVERRUNS, CHECKED, "overruns_in_row overruns in a row"),
+    CheckRow(
+        Check.SEND_FAILED, Fault.BUS_SEND_FAILED, CHECKED, "pdo_missing_cycles sends failed"
+    ),
+    CheckRow(Check.ANGLE, Fault.ANGLE_LIMIT, CHECKED, "the sensor's angle outside the limits"),
+    CheckRow(Check.VELOCITY, Fault.VELOCITY_LIMIT, CHECKED, "|velocity| above the limit"),
+    CheckRow(
+        Check.DISAGREEMENT,
+        Fault.ENCODER_DISAGREEMENT,
+        CHECKED,
+        "sensor and encoder over the limit apart, disagreement_cycles in a row",
+    ),
+    CheckRow(Check.TRACKING, Fault.TRACKING_ERROR, TORQUE, "|z1| above the limit"),
+    CheckRow(
+        Check.DRIVE_LEFT_OPERATION,
+        Fault.DRIVE_LEFT_OPERATION,
+        TORQUE,
+        "the drive, enabled for more than 2 cycles, reports another CiA 402 state",
+    ),
+    CheckRow(
+        Check.NO_DRIVE_PDO_YET,
+        Fault.DRIVE_PDO_MISSING,
+        WALKING,
+        "the state timed out and no drive TPDO1 ever came",
+    ),
+    CheckRow(
+        Check.NO_SENSOR_PDO_YET,
+        Fault.SENSOR_PDO_MISSING,
+        WALKING,
+        "the state timed out and no sensor TPDO1 ever came",
+    ),
+    CheckRow(
+        Check.STATE_TIMEOUT,
+        Fault.DRIVE_STATE_TIMEOUT,
+        WALKING,
+        "the drive did not follow within state_timeout_s (3 × in STARTING)",
+    ),
+)
+
+# what the jitted check reads, derived from the table
+PRIORITY = np.array([row.check for row in CHECKS], np.int64)
+CHECK_FAULTS = np.zeros(len(Check), np.int64)
+CHECK_STATES = np.zeros(len(Check), np.int64)
+for _row in CHECKS:
+    CHECK_FAULTS[_row.check] = _row.fault
+    CHECK_STATES[_row.check] = state_mask(_row.states)
+ANY_CHECK_STATES = state_mask(s for row in CHECKS for s in row.states)
+del _row
+
+
 @njit(cache=True, nogil=True)
-def check_motion(  # pragma: no cover - jitted, tested through its Python twin
-    lp: np.ndarray, angle_rad: float, velocity_rad_s: float, disagreement_rad: float
-) -> tuple[int, float]:
-    """(fault code, value in the fault's unit) of the first motion check that fails."""
-    if angle_rad < lp[L.LP_ANGLE_MIN_RAD] or angle_rad > lp[L.LP_ANGLE_MAX_RAD]:
-        return Fault.ANGLE_LIMIT, math.degrees(angle_rad)
-    if abs(velocity_rad_s) > lp[L.LP_VELOCITY_MAX_RAD_S]:
-        return Fault.VELOCITY_LIMIT, math.degrees(velocity_rad_s)
-    if disagreement_rad > lp[L.LP_DISAGREEMENT_RAD]:
-        return Fault.ENCODER_DISAGREEMENT, math.degrees(disagreement_rad)
-    return Fault.NONE, 0.0
+def _put(  # pragma: no cover - jitted
+    rows: np.ndarray, check: int, tripped: bool, value: float, limit: float, error_code: int
+) -> None:
+    row = rows[check]
+    row.tripped = tripped
+    row.value = value
+    row.limit = limit
+    row.error_code = error_code
+
+
+@njit(cache=True, nogil=True)
+def evaluate_checks(  # pragma: no cover - jitted
+    p: Record, rx: Record, m: Record, c: Record, z1_rad: float, now_ns: int, rows: np.ndarray
+) -> None:
+    """Fill every check's row from this cycle's readings (whether or not it applies now).
+
+    ``p`` params, ``rx`` receive state, ``m`` measurement, ``c`` cycle (kneectl/daemon/
+    layout.py); ``z1_rad`` the controller's last tracking error; values and limits in the
+    unit of the fault's row in FAULT_TABLE."""
+    nan = math.nan
+    _put(rows, Check.DRIVE_EMCY, rx.drive_emcy > 0, rx.drive_emcy, nan, rx.drive_emcy)
+    _put(rows, Check.SENSOR_EMCY, rx.sensor_emcy > 0, rx.sensor_emcy, nan, rx.sensor_emcy)
+    fault_bit = (m.got & GOT_TPDO1) != 0 and (m.statusword & cia402.SW_FAULT_BIT) != 0
+    _put(rows, Check.DRIVE_FAULT_BIT, fault_bit, m.statusword, nan, rx.last_emcy)
+    limit = p.pdo_missing_cycles
+    _put(rows, Check.DRIVE_PDO_MISSING, m.missing_drive >= limit, m.missing_drive, limit, 0)
+    _put(rows, Check.SENSOR_PDO_MISSING, m.missing_sensor >= limit, m.missing_sensor, limit, 0)
+    since = now_ns - rx.drive_heartbeat_ns
+    lost = p.heartbeat_lost_periods * p.drive_heartbeat_ns
+    _put(rows, Check.DRIVE_HEARTBEAT, since > lost, since * 1e-6, lost * 1e-6, 0)
+    since = now_ns - rx.sensor_heartbeat_ns
+    lost = p.heartbeat_lost_periods * p.sensor_heartbeat_ns
+    _put(rows, Check.SENSOR_HEARTBEAT, since > lost, since * 1e-6, lost * 1e-6, 0)
+    left = (m.seen_operational & 1) != 0 and rx.drive_nmt != NmtState.OPERATIONAL
+    _put(rows, Check.DRIVE_NMT, left, rx.drive_nmt, nan, 0)
+    left = (m.seen_operational & 2) != 0 and rx.sensor_nmt != NmtState.OPERATIONAL
+    _put(rows, Check.SENSOR_NMT, left, rx.sensor_nmt, nan, 0)
+    streak = c.overrun_streak
+    _put(rows, Check.OVERRUNS, streak >= p.overruns_in_row, streak, p.overruns_in_row, 0)
+    fails = c.send_errors
+    _put(rows, Check.SEND_FAILED, fails >= limit, fails, limit, 0)
+
+    sensor = (m.seen & GOT_SENSOR) != 0  # the motion checks need an angle to judge
+    angle = m.angle_rad
+    outside = angle < p.angle_min_rad or angle > p.angle_max_rad
+    crossed = p.angle_min_rad if angle < p.angle_min_rad else p.angle_max_rad
+    _put(rows, Check.ANGLE, sensor and outside, math.degrees(angle), math.degrees(crossed), 0)
+    velocity = m.velocity_rad_s
+    fast = abs(velocity) > p.velocity_max_rad_s
+    top = math.degrees(p.velocity_max_rad_s)
+    _put(rows, Check.VELOCITY, sensor and fast, math.degrees(velocity), top, 0)
+    apart = m.confirmed_disagreement_rad
+    over = apart > p.disagreement_rad
+    most = math.degrees(p.disagreement_rad)
+    _put(rows, Check.DISAGREEMENT, sensor and over, math.degrees(apart), most, 0)
+    error = abs(z1_rad)
+    most = math.degrees(p.tracking_error_rad)
+    _put(rows, Check.TRACKING, error > p.tracking_error_rad, math.degrees(error), most, 0)
+    left = (
+        c.state_cycles > 2
+        and (m.got & GOT_TPDO1) != 0
+        and m.drive_state != cia402.OPERATION_ENABLED
+    )
+    _put(rows, Check.DRIVE_LEFT_OPERATION, left, m.statusword, nan, rx.last_emcy)
+
+    timeout = p.state_timeout_cycles * (START_TIMEOUT_FACTOR if c.state == State.STARTING else 1)
+    late = c.state_cycles > timeout
+    no_drive = late and (m.seen & GOT_TPDO1) == 0
+    _put(rows, Check.NO_DRIVE_PDO_YET, no_drive, c.state_cycles, timeout, 0)
+    no_sensor = late and (m.seen & GOT_SENSOR) == 0
+    _put(rows, Check.NO_SENSOR_PDO_YET, no_sensor, c.state_cycles, timeout, 0)
+    _put(rows, Check.STATE_TIMEOUT, late, m.statusword, nan, 0)
+
+
+@njit(cache=True, nogil=True)
+def first_tripped(rows: np.ndarray, state: int) -> int:  # pragma: no cover - jitted
+    """The first check in CHECKS's order that tripped and applies in ``state``, or -1."""
+    for i in range(len(PRIORITY)):
+        check = PRIORITY[i]
+        if rows[check].tripped and (CHECK_STATES[check] >> state) & 1:
+            return int(check)
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def check_faults(  # pragma: no cover - jitted
+    p: Record, rx: Record, m: Record, c: Record, z1_rad: float, now_ns: int, rows: np.ndarray
+) -> int:
+    """The check to latch this cycle (a Check: its row in ``rows``), or -1: none."""
+    if not (ANY_CHECK_STATES >> c.state) & 1:
+        return -1
+    evaluate_checks(p, rx, m, c, z1_rad, now_ns, rows)
+    return first_tripped(rows, c.state)

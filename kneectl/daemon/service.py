@@ -25,23 +25,25 @@ import canopen
 from kneectl import __version__
 from kneectl.bus import native
 from kneectl.bus.bringup import Bringup, BringupError
-from kneectl.bus.cia402 import STATE_NAMES as DRIVE_STATE_NAMES
 from kneectl.bus.emcy import describe_error_code
 from kneectl.bus.layout import cycle_receive_cob_ids
 from kneectl.bus.nmt import state_name as nmt_state_name
 from kneectl.bus.spec import BusSpec, open_bus
 from kneectl.config import Config
 from kneectl.control.trajectory import gait_cycle_s
-from kneectl.daemon import layout as L
 from kneectl.daemon.engine import ControlLoop
 from kneectl.daemon.layout import (
     ALLOWED_IN,
     COMMAND_NAMES,
     MOTION_NAMES,
+    RESULT_ACCEPTED,
+    RESULT_REFUSED_STATE,
     SOCKET_COMMANDS,
+    STATE_NAMES,
     Command,
     Event,
     State,
+    status_reply,
 )
 from kneectl.daemon.notify import Notifier
 from kneectl.daemon.protocol import ProtocolError, Request, parse_request, reply_error, reply_ok
@@ -169,12 +171,11 @@ class Daemon:
         )
         while time.monotonic() < deadline:
             self._pump_events()
-            state = int(self.loop.snapshot()[L.ST_STATE])
-            if state in (State.READY, State.FAULT):
+            if self.loop.state() in (State.READY, State.FAULT):
                 break
             time.sleep(0.01)
         self._pump_events()
-        state_name = L.STATE_NAMES[int(self.loop.snapshot()[L.ST_STATE])]
+        state_name = STATE_NAMES[self.loop.state()]
         if state_name == "READY":
             self.log.info("ready", state=state_name)
         else:
@@ -203,70 +204,60 @@ class Daemon:
     def _tend_systemd(self) -> None:
         assert self.loop is not None
         st = self.loop.snapshot()
-        state = int(st[L.ST_STATE])
+        state = int(st["cycle"]["state"])
         if state != self._last_state:
             self._last_state = state
             self.notifier.status(self._status_line(st))
         now = time.monotonic()
         if now - self._last_watchdog >= self.notifier.watchdog_interval_s:
-            fresh_s = (native.monotonic_ns() - st[L.ST_LAST_CYCLE_OK_NS]) * 1e-9
+            fresh_s = (native.monotonic_ns() - int(st["timing"]["last_cycle_ok_ns"])) * 1e-9
             if fresh_s < self.cfg.daemon.watchdog_stale_s:  # only while deadlines are met
                 self.notifier.watchdog()
                 self._last_watchdog = now
 
     def _status_line(self, st: Any) -> str:
-        state = L.STATE_NAMES[int(st[L.ST_STATE])]
+        state = STATE_NAMES[int(st["cycle"]["state"])]
         if state == "FAULT":
-            fault = describe_fault(
-                int(st[L.ST_FAULT_CODE]),
-                float(st[L.ST_FAULT_VALUE]),
-                int(st[L.ST_FAULT_ERROR_CODE]),
-            )
-            return f"FAULT: {fault['text']}"
-        return f"{state}, {math.degrees(st[L.ST_ANGLE_RAD]):.1f}°"
+            return f"FAULT: {_fault(st['cycle'])['text']}"
+        return f"{state}, {math.degrees(st['measurement']['angle_rad']):.1f}°"
 
     # --- events from the cycle into the log ----------------------------------------------------
 
     def _pump_events(self) -> None:
         assert self.loop is not None
         for row in self.loop.drain_events():
-            kind = int(row[L.EV_KIND])
-            t_s = round(float(row[L.EV_T]), 6)
-            a, b, c, d = (
-                float(row[L.EV_A]),
-                float(row[L.EV_B]),
-                float(row[L.EV_C]),
-                float(row[L.EV_D]),
-            )
+            kind = int(row["kind"])
+            t_s = round(float(row["t_s"]), 6)
+            a, b, c, d = int(row["a"]), float(row["b"]), int(row["c"]), float(row["d"])
             if kind == Event.STATE:
                 self.log.info(
-                    "state", loop_time_s=t_s, old=L.STATE_NAMES[int(a)], new=L.STATE_NAMES[int(b)]
+                    "state", loop_time_s=t_s, old=STATE_NAMES[a], new=STATE_NAMES[int(b)]
                 )
             elif kind == Event.FAULT:
-                fault = describe_fault(int(a), b, int(c))
+                fault = describe_fault(a, b, c, d)
                 self.log.error("fault", loop_time_s=t_s, **fault)
             elif kind == Event.COMMAND:
                 self.log.info(
                     "command taken",
                     loop_time_s=t_s,
-                    command=COMMAND_NAMES.get(int(a), str(int(a))),
-                    accepted=int(b) == L.RESULT_ACCEPTED,
-                    state=L.STATE_NAMES[int(c)],
+                    command=COMMAND_NAMES.get(a, str(a)),
+                    accepted=int(b) == RESULT_ACCEPTED,
+                    state=STATE_NAMES[c],
                 )
             elif kind == Event.EMCY:
-                raw = int(c).to_bytes(4, "little") + int(d).to_bytes(4, "little")
-                node = "drive" if int(a) == self.cfg.bus.drive_node_id else "sensor"
+                raw = c.to_bytes(4, "little") + int(d).to_bytes(4, "little")
+                node = "drive" if a == self.cfg.bus.drive_node_id else "sensor"
                 self.log.warning(
                     "emergency message",
                     loop_time_s=t_s,
                     node=node,
-                    node_id=int(a),
+                    node_id=a,
                     code=f"0x{int(b):04X}",
                     meaning=describe_error_code(int(b)),
                     raw=raw.hex(" "),
                 )
             elif kind == Event.NMT:
-                node = "drive" if int(a) == self.cfg.bus.drive_node_id else "sensor"
+                node = "drive" if a == self.cfg.bus.drive_node_id else "sensor"
                 self.log.info(
                     "nmt state",
                     loop_time_s=t_s,
@@ -277,14 +268,14 @@ class Daemon:
                 self.log.info(
                     "gait cycle done",
                     loop_time_s=t_s,
-                    cycle=int(a),
+                    cycle=a,
                     max_abs_error_deg=round(math.degrees(b), 4),
                 )
             elif kind == Event.MOTION_DONE:
                 self.log.info(
                     "motion done",
                     loop_time_s=t_s,
-                    motion=MOTION_NAMES.get(int(a)),
+                    motion=MOTION_NAMES.get(a),
                     final_abs_error_deg=round(math.degrees(b), 4),
                 )
 
@@ -325,7 +316,7 @@ class Daemon:
         result = self.loop.command(command, a0, a1)
         if not result.accepted:
             now = self.status()["state"]
-            kind = "state" if result.result == L.RESULT_REFUSED_STATE else "busy"
+            kind = "state" if result.result == RESULT_REFUSED_STATE else "busy"
             return reply_error(kind, f"{request.cmd}: {result.reason} ({now})", request.id)
         self.log.info("request", cmd=request.cmd, **{k: v for k, v in args.items()})
         return reply_ok({"cmd": request.cmd, "status": self.status()}, request.id)
@@ -333,47 +324,19 @@ class Daemon:
     def status(self) -> dict[str, Any]:
         assert self.loop is not None
         st = self.loop.snapshot()
-        state = L.STATE_NAMES[int(st[L.ST_STATE])]
+        fields = status_reply(st)  # the status record's fields that have a reply key
+        cycle = st["cycle"]
         fault = None
-        if state == "FAULT" or st[L.ST_FAULT_CODE]:
-            fault = describe_fault(
-                int(st[L.ST_FAULT_CODE]),
-                float(st[L.ST_FAULT_VALUE]),
-                int(st[L.ST_FAULT_ERROR_CODE]),
-            )
-        track = float(st[L.ST_TRACKING_MAX_LAST_RAD])
-        drive_state = int(st[L.ST_DRIVE_STATE])
+        if cycle["state"] == State.FAULT or cycle["fault_code"]:
+            fault = _fault(cycle)
         return {
-            "state": state,
-            "motion": MOTION_NAMES.get(int(st[L.ST_MOTION])),
+            "state": fields.pop("state"),
+            "motion": fields.pop("motion"),
             "fault": fault,
-            "angle_deg": round(math.degrees(st[L.ST_ANGLE_RAD]), 4),
-            "desired_deg": round(math.degrees(st[L.ST_DESIRED_RAD]), 4),
-            "target_deg": round(math.degrees(st[L.ST_TARGET_RAD]), 4),
-            "velocity_dps": round(math.degrees(st[L.ST_VELOCITY_RAD_S]), 3),
-            "torque_nm": round(float(st[L.ST_TORQUE_NM]), 3),
-            "torque_actual_nm": round(float(st[L.ST_TORQUE_ACTUAL_NM]), 3),
-            "encoder_angle_deg": round(math.degrees(st[L.ST_ENCODER_ANGLE_RAD]), 4),
-            "loop_cycles": int(st[L.ST_CYCLES]),
-            "loop_overruns": int(st[L.ST_OVERRUNS]),
-            "loop_missed_cycles": int(st[L.ST_MISSED_CYCLES]),
-            "last_wake_latency_us": round(st[L.ST_LAST_WAKE_LATENCY_NS] * 1e-3, 1),
-            "last_work_us": round(st[L.ST_LAST_WORK_NS] * 1e-3, 1),
-            "telemetry_drops": int(st[L.ST_TELEMETRY_DROPS]),
+            **fields,
+            "telemetry_drops": self.loop.telemetry_drops(),
             "telemetry_file": str(self.telemetry.path) if self.telemetry else None,
-            "tracking_max_abs_error_deg": (round(math.degrees(track), 4) if track >= 0 else None),
-            "gait_cycles_done": int(st[L.ST_GAIT_CYCLES_DONE]),
-            "gait_cycles_total": int(st[L.ST_GAIT_CYCLES_TOTAL]),
-            "drive_state": DRIVE_STATE_NAMES[drive_state] if 0 <= drive_state < 9 else None,
-            "statusword": f"0x{int(st[L.ST_STATUSWORD]):04X}",
-            "drive_nmt": nmt_state_name(int(st[L.ST_DRIVE_NMT])),
-            "sensor_nmt": nmt_state_name(int(st[L.ST_SENSOR_NMT])),
-            "emcy_count": int(st[L.ST_EMCY_COUNT]),
-            "malformed_frames": int(st[L.ST_MALFORMED_FRAMES]),
-            "saturated_cycles": int(st[L.ST_SATURATED_CYCLES]),
-            "held_cycles": int(st[L.ST_HELD_CYCLES]),
             "uptime_s": round(time.monotonic() - self.started_monotonic, 3),
-            "loop_time_s": round(float(st[L.ST_TIME_S]), 6),
             "bus": str(self.bus_spec),
             "version": __version__,
         }
@@ -408,6 +371,16 @@ class Daemon:
         if self.server is not None:
             self.server.close()
         self.log.info("stopped")
+
+
+def _fault(cycle: Any) -> dict[str, object]:
+    """The latched fault of a status snapshot's cycle record, described."""
+    return describe_fault(
+        int(cycle["fault_code"]),
+        float(cycle["fault_value"]),
+        int(cycle["fault_error_code"]),
+        float(cycle["fault_limit"]),
+    )
 
 
 def configured(

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from kneectl.daemon import layout as L
 from kneectl.daemon.engine import ControlLoop
+from kneectl.daemon.layout import TELEMETRY_COLUMNS, TELEMETRY_TABLE
 
 __all__ = ["TelemetryWriter", "telemetry_path"]
 
@@ -27,19 +27,8 @@ DRAIN_PERIOD_S = 0.05
 FLUSH_PERIOD_S = 0.5
 WRITER_NICE = 10
 
-# column formats: integers as integers, times to the ns, the rest to 6 significant digits
-_FORMATS = {
-    "t_s": "%.9f",
-    "cycle": "%d",
-    "state": "%d",
-    "statusword": "%d",
-    "missing": "%d",
-    "wake_latency_us": "%.3f",
-    "sync_late_us": "%.3f",
-    "rx_us": "%.3f",
-    "work_us": "%.3f",
-}
-ROW_FORMAT = ",".join(_FORMATS.get(name, "%.6g") for name in L.TELEMETRY_COLUMNS)
+# column formats (layout.TELEMETRY_TABLE): integers as integers, times to the ns or µs
+ROW_FORMAT = ",".join(column.format for column in TELEMETRY_TABLE)
 
 
 def telemetry_path(directory: Path, started: float | None = None) -> Path:
@@ -55,7 +44,7 @@ class TelemetryWriter:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file = path.open("w", encoding="ascii", buffering=1 << 20)
-        self._file.write(",".join(L.TELEMETRY_COLUMNS) + "\n")
+        self._file.write(",".join(TELEMETRY_COLUMNS) + "\n")
         self._file.flush()
         self.rows_written = 0
         self._stop = threading.Event()

@@ -1,0 +1,728 @@
+"""The stages of the 1 kHz cycle: jitted functions of the cycle's named records.
+
+kneectl/daemon/loop.py calls them in this order, between its schedule and its I/O:
+
+1. :func:`take_frame` for each frame received (PDO values, heartbeats, EMCY into ``rx``);
+2. :func:`measure`: this SYNC's readings (angles, velocity, the drive's state, what is
+   missing, the encoder against the sensor);
+3. :func:`take_command`: the mailbox's command, checked against the commands table;
+4. :func:`kneectl.daemon.safety.check_faults`, then :func:`latch_fault` on a fault;
+5. :func:`drive_state_machine`: the controlword, from the table of daemon state × drive
+   state, and the daemon's state transitions that follow the drive;
+6. :func:`run_motion`: the ends of jogs, gaits and stops;
+7. :func:`control`: one controller step (kneectl/control/kernel.py) when torque is on;
+8. :func:`torque_output`: u → the per mille that RPDO1 carries;
+9. :func:`count_cycle` and :func:`publish`: the state event, telemetry and status.
+
+Records (kneectl/daemon/layout.py): ``p`` params, ``rx``, ``m`` measurement, ``c`` cycle,
+``mo`` motion, ``o`` output, ``tm`` timing; ``ctl`` the controller's arrays. Each stage is
+tested on plain arrays in tests/kneectl/daemon/test_stages.py. Nothing here allocates.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from kneectl.bus import cia402, layout
+from kneectl.bus.frames import (
+    F_DATA,
+    F_DLC,
+    F_FLAGS,
+    F_ID,
+    FLAG_ERROR,
+    FLAG_EXTENDED,
+    FLAG_REMOTE,
+    frame_u16,
+    frame_u32,
+    read_field,
+)
+from kneectl.bus.nmt import STATE_MASK, NmtState
+from kneectl.control.kernel import (
+    I_ANGLE_RAD,
+    I_TIME_S,
+    I_VELOCITY_RAD_S,
+    O_DDX1D,
+    O_DX1D,
+    O_F_HAT,
+    O_SATURATED,
+    O_U,
+    O_W_NORM,
+    O_X1D,
+    O_Z1,
+    O_Z2,
+    control_step,
+    reset_controller,
+)
+from kneectl.control.trajectory import (
+    evaluate,
+    minimum_jerk_time_s,
+    write_gait,
+    write_hold,
+    write_quintic,
+)
+from kneectl.daemon.layout import (
+    ALLOWED_MASKS,
+    GOT_ALL,
+    GOT_CONTROL_INPUTS,
+    GOT_DRIVE,
+    GOT_SENSOR,
+    GOT_TPDO1,
+    GOT_TPDO2,
+    RESULT_ACCEPTED,
+    RESULT_REFUSED_STATE,
+    TORQUE_STATE_MASK,
+    Command,
+    Controller,
+    Event,
+    Motion,
+    Record,
+    Ring,
+    Shared,
+    State,
+    compiler_barrier,
+    state_mask,
+)
+from kneectl.daemon.safety import CHECK_FAULTS
+
+__all__ = [
+    "control",
+    "count_cycle",
+    "drive_state_machine",
+    "latch_fault",
+    "measure",
+    "publish",
+    "push_event",
+    "run_motion",
+    "take_command",
+    "take_frame",
+    "torque_output",
+]
+
+MIN_MOTION_S = 0.2  # the shortest jog or approach
+
+
+@njit(cache=True, nogil=True)
+def push_event(  # pragma: no cover - jitted
+    events: Ring, t_s: float, kind: int, a: int, b: float, c: int, d: float
+) -> None:
+    """One event row (layout.Event says what a-d hold); a full ring counts a drop."""
+    head = events.head[0]
+    capacity = events.rows.shape[0]
+    if head.written - head.consumed >= capacity:
+        head.dropped += 1
+        return
+    row = events.rows[head.written % capacity]
+    row.t_s = t_s
+    row.kind = kind
+    row.a = a
+    row.b = b
+    row.c = c
+    row.d = d
+    compiler_barrier()  # the row before the count that hands it over
+    head.written += 1
+
+
+# --- 1. frames ----------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def take_frame(  # pragma: no cover - jitted
+    p: Record,
+    frame: np.ndarray,
+    rx: Record,
+    now_ns: int,
+    in_window: bool,
+    events: Ring,
+    t_s: float,
+) -> None:
+    """Take one decoded frame into ``rx``: PDO values, heartbeats, EMCY (bus layout table)."""
+    if frame[F_FLAGS] & FLAG_ERROR:
+        rx.bus_errors += 1
+        return
+    if frame[F_FLAGS] & (FLAG_EXTENDED | FLAG_REMOTE):
+        return
+    cob = frame[F_ID]
+    dlc = frame[F_DLC]
+    drive_tpdo1 = layout.DRIVE_TPDO1_BASE + p.drive_id
+    drive_tpdo2 = layout.DRIVE_TPDO2_BASE + p.drive_id
+    if cob in (drive_tpdo1, drive_tpdo2, layout.SENSOR_TPDO1_BASE + p.sensor_id):
+        if not in_window:
+            rx.late += 1  # the last cycle's, too late to use
+            return
+        if cob == drive_tpdo1:
+            if dlc != layout.DRIVE_TPDO1_DLC:
+                rx.malformed += 1  # counts as missing
+                return
+            rx.statusword = read_field(frame, layout.STATUSWORD)
+            rx.position = read_field(frame, layout.POSITION_ACTUAL)
+            rx.torque_permille = read_field(frame, layout.TORQUE_ACTUAL)
+            rx.got |= GOT_TPDO1
+        elif cob == drive_tpdo2:
+            if dlc != layout.DRIVE_TPDO2_DLC:
+                rx.malformed += 1
+                return
+            rx.velocity = read_field(frame, layout.VELOCITY_ACTUAL)
+            rx.got |= GOT_TPDO2
+        else:
+            if dlc != layout.SENSOR_TPDO1_DLC:
+                rx.malformed += 1
+                return
+            rx.sensor_counts = read_field(frame, layout.SENSOR_POSITION)
+            rx.got |= GOT_SENSOR
+        rx.seen |= rx.got
+    elif cob in (layout.HEARTBEAT_BASE + p.drive_id, layout.HEARTBEAT_BASE + p.sensor_id):
+        if dlc != layout.HEARTBEAT_DLC:
+            rx.malformed += 1
+            return
+        state = frame[F_DATA] & STATE_MASK
+        node = cob - layout.HEARTBEAT_BASE
+        if node == p.drive_id:
+            if state != rx.drive_nmt:
+                push_event(events, t_s, Event.NMT, node, state, 0, 0.0)
+            rx.drive_nmt = state
+            rx.drive_heartbeat_ns = now_ns
+        else:
+            if state != rx.sensor_nmt:
+                push_event(events, t_s, Event.NMT, node, state, 0, 0.0)
+            rx.sensor_nmt = state
+            rx.sensor_heartbeat_ns = now_ns
+    elif cob in (layout.EMCY_BASE + p.drive_id, layout.EMCY_BASE + p.sensor_id):
+        if dlc != layout.EMCY_DLC:
+            rx.malformed += 1
+            return
+        code = frame_u16(frame, 0)
+        node = cob - layout.EMCY_BASE
+        rx.emcy_count += 1
+        rx.last_emcy = code
+        push_event(events, t_s, Event.EMCY, node, code, frame_u32(frame, 0), frame_u32(frame, 4))
+        if code != 0:  # 0x0000: error reset / no error
+            if node == p.drive_id:
+                rx.drive_emcy = code
+            else:
+                rx.sensor_emcy = code
+
+
+@njit(cache=True, nogil=True)
+def start_receiving(rx: Record, origin_ns: int) -> None:  # pragma: no cover - jitted
+    """The receive state as the loop starts: heartbeat timers from now, nothing heard yet."""
+    rx.drive_heartbeat_ns = origin_ns
+    rx.sensor_heartbeat_ns = origin_ns
+    rx.drive_nmt = -1
+    rx.sensor_nmt = -1
+    rx.drive_emcy = -1
+    rx.sensor_emcy = -1
+    rx.seen = 0
+
+
+# --- 2. measurements ------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def sensor_angle_rad(p: Record, counts: int) -> float:  # pragma: no cover - jitted
+    """CiA 406 position value -> joint angle, wrapped to (-π, π]."""
+    angle = counts * (2.0 * math.pi / p.sensor_counts_per_turn) - p.sensor_offset_rad
+    turns = math.floor((angle + math.pi) / (2.0 * math.pi))
+    angle -= turns * 2.0 * math.pi  # now in [-π, π)
+    if angle == -math.pi:
+        angle = math.pi
+    return float(angle)
+
+
+@njit(cache=True, nogil=True)
+def disagreement_rad(  # pragma: no cover - jitted
+    encoder_referenced: bool, got: int, encoder_angle_rad: float, sensor_angle_rad: float
+) -> float:
+    """|motor encoder − angle sensor|, from two readings of the same SYNC only.
+
+    A cycle without one of the two PDOs holds the last value of the other: compared with a
+    fresh one, a moving leg looks like a disagreement of its velocity × the gap (measured in
+    a soak: docs/reliability.md). Missing PDOs are the PDO-missing check's to judge; a
+    sensor stuck while it still sends is caught here."""
+    both = GOT_TPDO1 | GOT_SENSOR
+    if not encoder_referenced or (got & both) != both:
+        return 0.0
+    return abs(encoder_angle_rad - sensor_angle_rad)
+
+
+@njit(cache=True, nogil=True)
+def measure(p: Record, rx: Record, m: Record, state: int) -> None:  # pragma: no cover
+    """This SYNC's readings into ``m``; a value not received this cycle is held."""
+    got = rx.got
+    m.got = got
+    m.seen = rx.seen
+    if got & GOT_SENSOR:
+        m.angle_rad = sensor_angle_rad(p, rx.sensor_counts)
+        m.missing_sensor = 0
+    elif rx.seen & GOT_SENSOR or state != State.STARTING:
+        m.missing_sensor += 1
+    if got & GOT_TPDO2:
+        m.velocity_rad_s = rx.velocity * p.velocity_rad_s_per_unit
+    if (got & GOT_DRIVE) == GOT_DRIVE:
+        m.missing_drive = 0
+    elif rx.seen & GOT_DRIVE or state != State.STARTING:
+        m.missing_drive += 1
+    m.statusword = rx.statusword
+    m.drive_state = cia402.decode_state(rx.statusword)
+    encoder_angle = rx.position * p.encoder_rad_per_count + m.encoder_offset_rad
+    if not m.encoder_referenced and (got & GOT_SENSOR) and (got & GOT_TPDO1):
+        m.encoder_offset_rad = m.angle_rad - rx.position * p.encoder_rad_per_count
+        encoder_angle = m.angle_rad
+        m.encoder_referenced = True
+    m.encoder_angle_rad = encoder_angle
+    apart = disagreement_rad(m.encoder_referenced, got, encoder_angle, m.angle_rad)
+    m.disagreement_rad = apart
+    # one reading of the pair may be old (udp delivered a TPDO sent before a machine stall
+    # into the next window: docs/reliability.md). It faults after disagreement_cycles in a
+    # row; a cycle before that holds the torque (control)
+    m.disagreement_run = m.disagreement_run + 1 if apart > p.disagreement_rad else 0
+    confirmed = m.disagreement_run >= p.disagreement_cycles
+    m.confirmed_disagreement_rad = apart if confirmed else 0.0
+    m.torque_actual_nm = rx.torque_permille * p.nm_per_permille
+    if rx.drive_nmt == NmtState.OPERATIONAL:
+        m.seen_operational |= 1
+    if rx.sensor_nmt == NmtState.OPERATIONAL:
+        m.seen_operational |= 2
+
+
+# --- 3. commands ----------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def command_allowed(cmd: int, state: int) -> bool:  # pragma: no cover - jitted
+    """The commands table (layout.ALLOWED_IN), as the cycle reads it."""
+    if cmd < 0 or cmd >= len(ALLOWED_MASKS):
+        return False
+    return bool((ALLOWED_MASKS[cmd] >> state) & 1)
+
+
+@njit(cache=True, nogil=True)
+def _move_to(  # pragma: no cover - jitted
+    mo: Record, ctl: Controller, t_s: float, target_rad: float, speed_rad_s: float
+) -> None:
+    """A minimum-jerk move from where the desired angle is now, to rest at the target."""
+    start = ctl.out[O_X1D]
+    duration = minimum_jerk_time_s(target_rad - start, speed_rad_s, MIN_MOTION_S)
+    write_quintic(ctl.traj, t_s, duration, start, target_rad, 0.0, 0.0)
+    mo.target_rad = target_rad
+    mo.end_s = t_s + duration
+
+
+@njit(cache=True, nogil=True)
+def apply_command(  # pragma: no cover - jitted
+    cmd: int,
+    arg0: float,
+    arg1: float,
+    p: Record,
+    c: Record,
+    m: Record,
+    rx: Record,
+    mo: Record,
+    ctl: Controller,
+    now_ns: int,
+    t_s: float,
+) -> None:
+    """What an accepted command does (layout.Command says what its arguments are)."""
+    if cmd == Command.ENABLE:
+        c.state = State.ENABLING
+        c.state_cycles = 0
+    elif cmd == Command.DISABLE:
+        c.state = State.DISABLING
+        c.state_cycles = 0
+        mo.kind = Motion.NONE
+    elif cmd == Command.JOG:
+        _move_to(mo, ctl, t_s, arg0, arg1)
+        c.state = State.RUNNING
+        mo.kind = Motion.JOG
+    elif cmd == Command.GAIT:
+        mo.gait_cycle_s = arg0
+        mo.gait_cycles = int(arg1)
+        mo.gait_cycles_done = 0
+        _move_to(mo, ctl, t_s, p.gait_entry_rad, p.approach_speed_rad_s)
+        c.state = State.RUNNING
+        mo.kind = Motion.APPROACH
+    elif cmd == Command.STOP:
+        c.state = State.STOPPING
+        mo.kind = Motion.NONE
+        x0 = ctl.out[O_X1D]
+        v0 = ctl.out[O_DX1D]
+        duration = p.stop_duration_s
+        target = min(max(x0 + 0.5 * v0 * duration, p.soft_min_rad), p.soft_max_rad)
+        write_quintic(ctl.traj, t_s, duration, x0, target, v0, ctl.out[O_DDX1D])
+        mo.target_rad = target
+        mo.end_s = t_s + duration
+    elif cmd == Command.RESET:
+        c.state = State.RESETTING
+        c.state_cycles = 0
+        c.reset_step = 0
+        c.fault_code = 0
+        c.fault_value = 0.0
+        c.fault_limit = 0.0
+        c.fault_error_code = 0
+        c.overrun_streak = 0
+        rx.drive_emcy = -1
+        rx.sensor_emcy = -1
+        rx.drive_heartbeat_ns = now_ns
+        rx.sensor_heartbeat_ns = now_ns
+        m.missing_drive = 0
+        m.missing_sensor = 0
+        m.encoder_referenced = False
+    elif cmd == Command.SHUTDOWN:
+        c.state = State.SHUTTING_DOWN
+        c.state_cycles = 0
+        mo.kind = Motion.NONE
+
+
+@njit(cache=True, nogil=True)
+def take_command(  # pragma: no cover - jitted
+    p: Record,
+    mb: Record,
+    c: Record,
+    m: Record,
+    rx: Record,
+    mo: Record,
+    ctl: Controller,
+    now_ns: int,
+    t_s: float,
+    events: Ring,
+) -> None:
+    """A new command in the mailbox: take it if the table allows it in this state; answer."""
+    seq = mb.seq
+    if seq == c.last_seq:
+        return
+    c.last_seq = seq
+    cmd = mb.cmd
+    result = RESULT_REFUSED_STATE
+    if command_allowed(cmd, c.state):
+        result = RESULT_ACCEPTED
+        apply_command(cmd, mb.arg0, mb.arg1, p, c, m, rx, mo, ctl, now_ns, t_s)
+    mb.result = result
+    compiler_barrier()  # the result before the acknowledgement the caller waits for
+    mb.ack_seq = seq
+    push_event(events, t_s, Event.COMMAND, cmd, result, c.state, 0.0)
+
+
+# --- 4. a fault -------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def latch_fault(  # pragma: no cover - jitted
+    c: Record, mo: Record, rx: Record, row: Record, check: int, t_s: float, events: Ring
+) -> None:
+    """Latch the fault of check ``check`` (its ``row`` of the check scratch): FAULT."""
+    fault = CHECK_FAULTS[check]
+    push_event(events, t_s, Event.FAULT, fault, row.value, row.error_code, row.limit)
+    c.state = State.FAULT
+    c.state_cycles = 0
+    c.fault_phase = 0
+    mo.kind = Motion.NONE
+    c.fault_code = fault
+    c.fault_value = row.value
+    c.fault_limit = row.limit
+    c.fault_error_code = row.error_code
+    c.fault_time_s = t_s
+    rx.drive_emcy = -1
+    rx.sensor_emcy = -1
+
+
+# --- 5. the controlword -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Walk:
+    """In one daemon state: the controlword to send, by the drive's CiA 402 state (default
+    for those not named), and the drive states that move the daemon to another state."""
+
+    controlword: int
+    by_drive_state: dict[int, int] = field(default_factory=dict)
+    next_state: dict[int, State] = field(default_factory=dict)
+
+
+DRIVE_STATES = range(len(cia402.STATE_NAMES))
+# BRIEF §3's controlwords. Sequenced steps a table cannot say are in drive_state_machine:
+# STARTING waits for the drive's first TPDO and both nodes OPERATIONAL; FAULT quick-stops,
+# then takes the voltage away; RESETTING makes the fault reset's rising edge; SHUTTING_DOWN
+# gives up waiting after the state timeout.
+WALKS: dict[State, Walk] = {
+    State.STARTING: Walk(
+        cia402.CW_SWITCH_ON,
+        {
+            cia402.NOT_READY: cia402.CW_SHUTDOWN,
+            cia402.SWITCH_ON_DISABLED: cia402.CW_SHUTDOWN,
+            cia402.FAULT: cia402.CW_DISABLE_VOLTAGE,
+        },
+        {cia402.SWITCHED_ON: State.READY},
+    ),
+    State.READY: Walk(cia402.CW_SWITCH_ON),
+    State.ENABLING: Walk(cia402.CW_ENABLE_OPERATION, {}, {cia402.OPERATION_ENABLED: State.ENABLED}),
+    State.ENABLED: Walk(cia402.CW_ENABLE_OPERATION),
+    State.RUNNING: Walk(cia402.CW_ENABLE_OPERATION),
+    State.STOPPING: Walk(cia402.CW_ENABLE_OPERATION),
+    State.DISABLING: Walk(cia402.CW_SWITCH_ON, {}, {cia402.SWITCHED_ON: State.READY}),
+    State.FAULT: Walk(cia402.CW_QUICK_STOP),  # then CW_DISABLE_VOLTAGE (fault_phase 1)
+    State.RESETTING: Walk(
+        cia402.CW_DISABLE_VOLTAGE,
+        {
+            cia402.FAULT: cia402.CW_FAULT_RESET,  # every other pair of cycles: the edge again
+            cia402.NOT_READY: cia402.CW_SHUTDOWN,
+            cia402.SWITCH_ON_DISABLED: cia402.CW_SHUTDOWN,
+            cia402.READY_TO_SWITCH_ON: cia402.CW_SWITCH_ON,
+            cia402.SWITCHED_ON: cia402.CW_SWITCH_ON,
+        },
+        {cia402.SWITCHED_ON: State.READY},
+    ),
+    State.SHUTTING_DOWN: Walk(  # stopped once the drive is out of OPERATION ENABLED
+        cia402.CW_SHUTDOWN,
+        {},
+        {ds: State.STOPPED for ds in DRIVE_STATES if ds != cia402.OPERATION_ENABLED},
+    ),
+    State.STOPPED: Walk(cia402.CW_SWITCH_ON),
+}
+# a quick stop is done (the drive is torque-free or stopped) in these drive states
+QUICK_STOP_DONE = state_mask(
+    (cia402.QUICK_STOP_ACTIVE, cia402.SWITCH_ON_DISABLED, cia402.FAULT, cia402.NOT_READY)
+)
+QUICK_STOP_MAX_CYCLES = 3  # then torque off whatever the drive says
+
+
+def _tables() -> tuple[np.ndarray, np.ndarray]:
+    controlwords = np.zeros((len(State), len(DRIVE_STATES)), np.int64)
+    next_states = np.full((len(State), len(DRIVE_STATES)), -1, np.int64)
+    for state, walk in WALKS.items():
+        for ds in DRIVE_STATES:
+            controlwords[state, ds] = walk.by_drive_state.get(ds, walk.controlword)
+            next_states[state, ds] = walk.next_state.get(ds, -1)
+    return controlwords, next_states
+
+
+CONTROLWORDS, NEXT_STATES = _tables()
+
+
+@njit(cache=True, nogil=True)
+def hold_here(angle_rad: float, mo: Record, ctl: Controller) -> None:  # pragma: no cover
+    """Torque just came on: the controller starts afresh, holding the present angle."""
+    reset_controller(ctl.filter_state, ctl.w)
+    write_hold(ctl.traj, angle_rad)
+    ctl.out[O_X1D] = angle_rad
+    ctl.out[O_DX1D] = 0.0
+    ctl.out[O_DDX1D] = 0.0
+    mo.target_rad = angle_rad
+
+
+@njit(cache=True, nogil=True)
+def drive_state_machine(  # pragma: no cover - jitted
+    p: Record, m: Record, c: Record, mo: Record, o: Record, ctl: Controller
+) -> None:
+    """The controlword for this cycle (``o``) and the transitions the drive's state makes."""
+    state = c.state
+    ds = m.drive_state
+    controlword = CONTROLWORDS[state, ds]
+    next_state = NEXT_STATES[state, ds]
+    if state == State.STARTING:
+        if (m.seen & GOT_TPDO1) == 0:
+            controlword = cia402.CW_DISABLE_VOLTAGE  # nothing heard of the drive yet
+            next_state = -1
+        elif next_state == State.READY and (m.seen_operational & 3) != 3:
+            next_state = -1  # both nodes OPERATIONAL first
+    elif state == State.FAULT:
+        if c.fault_phase == 0 and (
+            (QUICK_STOP_DONE >> ds) & 1 or c.state_cycles >= QUICK_STOP_MAX_CYCLES
+        ):
+            c.fault_phase = 1
+        if c.fault_phase == 1:
+            controlword = cia402.CW_DISABLE_VOLTAGE
+    elif state == State.RESETTING:
+        if c.reset_step < 2:  # bit 7 low, then high: the rising edge
+            controlword = cia402.CW_FAULT_RESET if c.reset_step else cia402.CW_DISABLE_VOLTAGE
+            c.reset_step += 1
+            next_state = -1
+        elif ds == cia402.FAULT and c.state_cycles % 4 >= 2:
+            controlword = cia402.CW_DISABLE_VOLTAGE
+    elif state == State.SHUTTING_DOWN:
+        if c.state_cycles > p.state_timeout_cycles:
+            next_state = State.STOPPED
+    elif state == State.ENABLING and next_state == State.ENABLED:
+        hold_here(m.angle_rad, mo, ctl)
+    o.controlword = controlword
+    o.torque_on = bool((TORQUE_STATE_MASK >> state) & 1)
+    if next_state >= 0:
+        c.state = next_state
+
+
+# --- 6. motions ------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _motion_done(  # pragma: no cover - jitted
+    c: Record, mo: Record, ctl: Controller, t_s: float, events: Ring
+) -> None:
+    done = mo.kind
+    write_hold(ctl.traj, mo.target_rad)
+    mo.kind = Motion.NONE
+    c.state = State.ENABLED
+    push_event(events, t_s, Event.MOTION_DONE, done, abs(ctl.out[O_Z1]), 0, 0.0)
+
+
+@njit(cache=True, nogil=True)
+def run_motion(  # pragma: no cover - jitted
+    p: Record, c: Record, mo: Record, ctl: Controller, t_s: float, events: Ring
+) -> None:
+    """The approach's end starts the gait; gait cycles are counted; motions end in a hold."""
+    if c.state == State.RUNNING and mo.kind == Motion.APPROACH and t_s >= mo.end_s:
+        mo.kind = Motion.GAIT
+        mo.gait_start_s = t_s
+        phase_t = p.gait_entry_phase_rad / (2.0 * math.pi) * mo.gait_cycle_s
+        write_gait(ctl.traj, ctl.gait_template, t_s - phase_t, mo.gait_cycle_s)
+        mo.end_s = t_s + mo.gait_cycles * mo.gait_cycle_s
+        mo.tracking_now_rad = 0.0
+    if c.state == State.RUNNING and mo.kind == Motion.GAIT:
+        done = int((t_s - mo.gait_start_s) / mo.gait_cycle_s)
+        if t_s >= mo.end_s:
+            done = mo.gait_cycles  # the last cycle ends with the motion, rounding or not
+        if done > mo.gait_cycles_done:
+            mo.gait_cycles_done = done
+            mo.tracking_last_rad = mo.tracking_now_rad
+            push_event(events, t_s, Event.GAIT_CYCLE, done, mo.tracking_now_rad, 0, 0.0)
+            mo.tracking_now_rad = 0.0
+        if t_s >= mo.end_s:
+            mo.target_rad = p.gait_entry_rad
+            _motion_done(c, mo, ctl, t_s, events)
+    if c.state == State.RUNNING and mo.kind == Motion.JOG and t_s >= mo.end_s:
+        _motion_done(c, mo, ctl, t_s, events)
+    if c.state == State.STOPPING and t_s >= mo.end_s:
+        write_hold(ctl.traj, mo.target_rad)
+        c.state = State.ENABLED
+
+
+# --- 7. control, 8. the torque sent ---------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def control(  # pragma: no cover - jitted
+    m: Record, c: Record, mo: Record, o: Record, ctl: Controller, t_s: float
+) -> None:
+    """One controller step on this SYNC's readings only, with torque on.
+
+    In a cycle without them (a PDO missing: the third in a row faults) the last torque is
+    held and nothing adapts: the held angle against a desired angle that moves on is no
+    tracking error, and the controller would drive into it (docs/reliability.md: a soak's
+    stall). So is a cycle whose two angles disagree (measure): one of them is wrong, and
+    which is not known."""
+    if o.torque_on and (TORQUE_STATE_MASK >> c.state) & 1:
+        if (m.got & GOT_CONTROL_INPUTS) != GOT_CONTROL_INPUTS or m.disagreement_run > 0:
+            c.held_cycles += 1  # u and z1 stay the last cycle's
+            evaluate(ctl.traj, t_s, ctl.out)  # the desired angle in telemetry moves on
+        else:
+            ctl.inputs[I_TIME_S] = t_s
+            ctl.inputs[I_ANGLE_RAD] = m.angle_rad
+            ctl.inputs[I_VELOCITY_RAD_S] = m.velocity_rad_s
+            control_step(ctl.p, ctl.traj, ctl.inputs, ctl.filter_state, ctl.w, ctl.basis, ctl.out)
+            out = ctl.out
+            o.u_nm = out[O_U]
+            o.z1_rad = out[O_Z1]
+            if out[O_SATURATED] != 0.0:
+                c.saturated_cycles += 1
+            error = abs(out[O_Z1])
+            if mo.kind == Motion.GAIT and error > mo.tracking_now_rad:
+                mo.tracking_now_rad = error
+    else:
+        o.u_nm = 0.0
+        o.z1_rad = 0.0
+    o.desired_rad = ctl.out[O_X1D] if o.torque_on else m.angle_rad
+
+
+@njit(cache=True, nogil=True)
+def torque_output(p: Record, o: Record) -> int:  # pragma: no cover - jitted
+    """u → the per mille RPDO1 carries, never above the limits."""
+    permille = round(o.u_nm / p.nm_per_permille)
+    if permille > p.max_permille:
+        permille = p.max_permille
+    elif permille < -p.max_permille:
+        permille = -p.max_permille
+    o.permille = permille
+    o.torque_nm = permille * p.nm_per_permille
+    return int(permille)
+
+
+# --- 9. bookkeeping ---------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def count_cycle(  # pragma: no cover - jitted
+    c: Record, old_state: int, t_s: float, events: Ring
+) -> None:
+    """A state change is an event and restarts the state's cycle count."""
+    if old_state != c.state:
+        push_event(events, t_s, Event.STATE, old_state, c.state, 0, 0.0)
+        c.state_cycles = 0
+    else:
+        c.state_cycles += 1
+    c.cycles += 1
+
+
+@njit(cache=True, nogil=True)
+def publish(  # pragma: no cover - jitted
+    rx: Record,
+    m: Record,
+    c: Record,
+    mo: Record,
+    o: Record,
+    tm: Record,
+    ctl: Controller,
+    shared: Shared,
+) -> None:
+    """The cycle's telemetry row, then the status: a copy of its records under the seqlock."""
+    ring = shared.telemetry
+    head = ring.head[0]
+    capacity = ring.rows.shape[0]
+    if head.written - head.consumed < capacity:
+        row = ring.rows[head.written % capacity]
+        row.t_s = tm.time_s
+        row.cycle = tm.cycle
+        row.state = c.state
+        row.desired_deg = math.degrees(ctl.out[O_X1D])
+        row.actual_deg = math.degrees(m.angle_rad)
+        row.velocity_dps = math.degrees(m.velocity_rad_s)
+        row.z1_deg = math.degrees(o.z1_rad)
+        row.z2_rad_s = ctl.out[O_Z2] if o.torque_on else 0.0
+        row.u_nm = o.u_nm
+        row.f_hat_nm = ctl.out[O_F_HAT] if o.torque_on else 0.0
+        row.w_norm = ctl.out[O_W_NORM]
+        row.statusword = m.statusword
+        row.torque_actual_nm = m.torque_actual_nm
+        row.encoder_angle_deg = math.degrees(m.encoder_angle_rad)
+        row.wake_latency_us = tm.wake_latency_ns * 1e-3
+        row.sync_late_us = tm.sync_late_ns * 1e-3
+        row.rx_us = tm.rx_ns * 1e-3
+        row.work_us = tm.work_ns * 1e-3
+        row.missing = GOT_ALL & ~m.got
+        compiler_barrier()
+        head.written += 1
+    else:
+        head.dropped += 1
+
+    st = shared.status[0]
+    st.seq += 1  # odd: being written
+    compiler_barrier()
+    st.cycle = c
+    st.measurement = m
+    st.rx = rx
+    st.motion = mo
+    st.output = o
+    st.timing = tm
+    compiler_barrier()
+    st.seq += 1  # even: consistent
+
+
+@njit(cache=True, nogil=True)
+def publish_stopped(shared: Shared) -> None:  # pragma: no cover - jitted
+    """The last status: the loop has ended."""
+    st = shared.status[0]
+    st.seq += 1
+    compiler_barrier()
+    st.cycle.state = State.STOPPED
+    compiler_barrier()
+    st.seq += 1

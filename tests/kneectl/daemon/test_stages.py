@@ -1,0 +1,681 @@
+"""The cycle's stages (kneectl/daemon/stages.py) called directly on plain arrays: frames,
+measurements, every command in every state, the controlword state machine, motions,
+control, the torque sent, the telemetry row and the status. The fault check has its own
+file (test_fault_checks.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from kneectl.bus import cia402
+from kneectl.bus.frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE
+from kneectl.config import Config, load_config
+from kneectl.control.kernel import O_DX1D, O_U, O_X1D, O_Z1
+from kneectl.control.trajectory import GAIT, HOLD, QUINTIC
+from kneectl.daemon import stages
+from kneectl.daemon.layout import (
+    ALLOWED_IN,
+    GOT_ALL,
+    GOT_SENSOR,
+    GOT_TPDO1,
+    GOT_TPDO2,
+    RESULT_ACCEPTED,
+    RESULT_REFUSED_STATE,
+    STATE_NAMES,
+    Command,
+    Event,
+    Motion,
+    State,
+    status_reply,
+)
+from tests.kneectl.daemon.cycle_rig import Rig, frame
+
+OPERATION_ENABLED_SW = 0x0237
+SWITCHED_ON_SW = 0x0233
+FAULT_SW = 0x0218
+
+
+@pytest.fixture(scope="module")
+def cfg() -> Config:
+    return load_config()
+
+
+@pytest.fixture
+def rig(cfg: Config) -> Rig:
+    return Rig(cfg)
+
+
+def take(rig: Rig, cob: int, data: bytes, in_window: bool = True, now: int = 123) -> None:
+    stages.take_frame(rig.p, frame(cob, data), rig.rx, now, in_window, rig.events, 0.5)
+
+
+# --- frames (moved from test_loop_units.py) --------------------------------------------------
+
+
+def test_pdos_in_the_window_set_values_and_flags(rig: Rig) -> None:
+    take(
+        rig,
+        0x181,
+        (0x0237).to_bytes(2, "little")
+        + (-1000).to_bytes(4, "little", signed=True)
+        + (-25).to_bytes(2, "little", signed=True),
+    )
+    take(rig, 0x281, (-1500).to_bytes(4, "little", signed=True))
+    take(rig, 0x182, (40000).to_bytes(4, "little"))
+    assert rig.rx["got"] == GOT_ALL
+    assert rig.rx["statusword"] == 0x0237
+    assert rig.rx["position"] == -1000
+    assert rig.rx["torque_permille"] == -25
+    assert rig.rx["velocity"] == -1500
+    assert rig.rx["sensor_counts"] == 40000
+
+
+def test_a_pdo_of_the_wrong_length_counts_as_missing(rig: Rig) -> None:
+    take(rig, 0x181, bytes(7))
+    take(rig, 0x281, bytes(3))
+    take(rig, 0x182, bytes(8))
+    assert rig.rx["got"] == 0
+    assert rig.rx["malformed"] == 3
+
+
+def test_a_pdo_outside_the_window_is_late_and_not_used(rig: Rig) -> None:
+    take(rig, 0x182, (777).to_bytes(4, "little"), in_window=False)
+    assert rig.rx["got"] == 0 and rig.rx["sensor_counts"] == 0
+    assert rig.rx["late"] == 1
+
+
+def test_emcy_is_pending_with_its_code_and_raw_bytes_in_an_event(rig: Rig) -> None:
+    take(rig, 0x081, bytes([0x10, 0x23, 0x01, 0xAA, 0xBB, 0xCC, 0xDD, 0xEE]))
+    assert rig.rx["drive_emcy"] == 0x2310
+    row = rig.event_rows()[0]
+    assert row["kind"] == Event.EMCY and row["b"] == 0x2310
+    raw = int(row["c"]).to_bytes(4, "little") + int(row["d"]).to_bytes(4, "little")
+    assert raw == bytes([0x10, 0x23, 0x01, 0xAA, 0xBB, 0xCC, 0xDD, 0xEE])
+    take(rig, 0x081, bytes(8))  # error reset: no new pending fault
+    assert rig.rx["drive_emcy"] == 0x2310
+    take(rig, 0x082, bytes([0x00, 0x73, 0, 0, 0, 0, 0, 0]))
+    assert rig.rx["sensor_emcy"] == 0x7300
+
+
+def test_heartbeat_records_time_and_state_changes(rig: Rig) -> None:
+    take(rig, 0x701, bytes([0x7F]), now=1000)
+    take(rig, 0x701, bytes([0x05]), now=2000)
+    take(rig, 0x701, bytes([0x05]), now=3000)
+    assert rig.rx["drive_heartbeat_ns"] == 3000 and rig.rx["drive_nmt"] == 0x05
+    kinds = [int(r["kind"]) for r in rig.event_rows()]
+    assert kinds == [Event.NMT, Event.NMT]  # one per change, not per heartbeat
+    take(rig, 0x701, bytes([0x05, 0x00]))
+    assert rig.rx["malformed"] == 1
+    take(rig, 0x702, bytes([0x85]), now=4000)  # bit 7: node guarding's toggle bit
+    assert rig.rx["sensor_nmt"] == 0x05 and rig.rx["sensor_heartbeat_ns"] == 4000
+
+
+def test_frames_of_others_and_error_frames_are_ignored(rig: Rig) -> None:
+    before = rig.rx.copy()
+    for cob in (0x080, 0x201, 0x77F, 0x183, 0x601, 0x581):  # ours, or not for us
+        take(rig, cob, bytes(8))
+    assert rig.rx == before
+    stages.take_frame(rig.p, frame(0x181, bytes(8), FLAG_ERROR), rig.rx, 0, True, rig.events, 0.0)
+    assert rig.rx["bus_errors"] == 1 and rig.rx["got"] == 0
+
+
+@settings(max_examples=500, deadline=None)
+@given(
+    cob=st.sampled_from([0x181, 0x281, 0x182, 0x081, 0x082, 0x701, 0x702]) | st.integers(0, 0x7FF),
+    data=st.binary(min_size=0, max_size=8),
+    flags=st.sampled_from([0, FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR]),
+    in_window=st.booleans(),
+)
+def test_dispatch_takes_any_frame_and_only_well_formed_pdos(
+    cfg: Config, cob: int, data: bytes, flags: int, in_window: bool
+) -> None:
+    rig = Rig(cfg)
+    stages.take_frame(rig.p, frame(cob, data, flags), rig.rx, 7, in_window, rig.events, 0.0)
+    got = int(rig.rx["got"])
+    expected_length = {0x181: 8, 0x281: 4, 0x182: 4}
+    well_formed_pdo = flags == 0 and in_window and expected_length.get(cob, -1) == len(data)
+    assert bool(got) == well_formed_pdo  # taken exactly when it is a well-formed PDO
+    pending = {0x081: rig.rx["drive_emcy"], 0x082: rig.rx["sensor_emcy"]}
+    for emcy_cob, code in pending.items():
+        if cob == emcy_cob and flags == 0 and len(data) == 8 and data[:2] != b"\0\0":
+            assert code == int.from_bytes(data[:2], "little")  # an EMCY's code is pending
+        elif code != -1:
+            assert cob == emcy_cob and len(data) == 8  # nothing else makes one pending
+    assert rig.events.head[0]["written"] <= 1  # at most one event per frame
+
+
+# --- measurements ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("counts", "expected_deg"),
+    [
+        (0, 0.0),
+        (16384, 90.0),
+        (65536 - 182, -0.9997),
+        (32768, 180.0),
+        (65535, -0.0055),
+    ],
+)
+def test_sensor_counts_wrap_into_minus_180_to_180(
+    rig: Rig, counts: int, expected_deg: float
+) -> None:
+    angle = stages.sensor_angle_rad(rig.p, counts)
+    assert math.degrees(angle) == pytest.approx(expected_deg, abs=1e-3)
+
+
+def test_disagreement_compares_readings_of_the_same_sync_only() -> None:
+    both = GOT_TPDO1 | GOT_SENSOR
+    assert stages.disagreement_rad(True, both, 0.30, 0.20) == pytest.approx(0.10)
+    assert stages.disagreement_rad(True, GOT_ALL, 0.20, 0.30) == pytest.approx(0.10)
+    # one of the two PDOs missing this cycle: the held value is not compared
+    assert stages.disagreement_rad(True, GOT_TPDO1 | GOT_TPDO2, 0.30, 0.20) == 0.0
+    assert stages.disagreement_rad(True, GOT_SENSOR, 0.30, 0.20) == 0.0
+    # before the encoder is referenced to the sensor
+    assert stages.disagreement_rad(False, both, 0.30, 0.20) == 0.0
+
+
+def _readings(rig: Rig, got: int, counts: int, position: int, rpm: int = 0) -> None:
+    rx = rig.rx
+    rx["got"] = got
+    rx["seen"] |= got
+    rx["sensor_counts"] = counts
+    rx["position"] = position
+    rx["velocity"] = rpm
+    rx["statusword"] = OPERATION_ENABLED_SW
+
+
+def test_measure_references_the_encoder_to_the_sensor_and_holds_what_is_missing(
+    rig: Rig,
+) -> None:
+    p, m = rig.p, rig.m
+    counts_30 = round(math.radians(30) / (2 * math.pi) * p["sensor_counts_per_turn"])
+    _readings(rig, GOT_ALL, counts_30, 1000, rpm=600)
+    stages.measure(p, rig.rx, m, State.READY)
+    assert math.degrees(m["angle_rad"]) == pytest.approx(30, abs=0.01)
+    assert m["encoder_referenced"] and m["encoder_angle_rad"] == m["angle_rad"]
+    assert m["velocity_rad_s"] == pytest.approx(600 * p["velocity_rad_s_per_unit"])
+    assert m["drive_state"] == cia402.OPERATION_ENABLED and m["missing_drive"] == 0
+    # the encoder moves on 100 counts: the same offset, its own angle
+    _readings(rig, GOT_ALL, counts_30, 1100)
+    stages.measure(p, rig.rx, m, State.READY)
+    moved = 100 * p["encoder_rad_per_count"]
+    assert m["encoder_angle_rad"] == pytest.approx(m["angle_rad"] + moved)
+    assert m["disagreement_rad"] == pytest.approx(moved)
+    # nothing this cycle: angle and velocity held, both counted missing
+    angle, velocity = m["angle_rad"], m["velocity_rad_s"]
+    _readings(rig, 0, 0, 0, rpm=-9999)
+    stages.measure(p, rig.rx, m, State.READY)
+    assert (m["angle_rad"], m["velocity_rad_s"]) == (angle, velocity)
+    assert (m["missing_drive"], m["missing_sensor"], m["got"]) == (1, 1, 0)
+    assert m["disagreement_rad"] == 0.0  # no pair of this SYNC to compare
+
+
+def test_before_the_first_pdos_nothing_is_missing_while_starting(rig: Rig) -> None:
+    stages.measure(rig.p, rig.rx, rig.m, State.STARTING)
+    assert (rig.m["missing_drive"], rig.m["missing_sensor"]) == (0, 0)
+    stages.measure(rig.p, rig.rx, rig.m, State.READY)
+    assert (rig.m["missing_drive"], rig.m["missing_sensor"]) == (1, 1)
+
+
+def test_a_disagreement_is_confirmed_after_its_cycles_in_a_row(rig: Rig) -> None:
+    p, m = rig.p, rig.m
+    _readings(rig, GOT_ALL, 0, 0)
+    stages.measure(p, rig.rx, m, State.ENABLED)  # referenced at 0
+    off = round(1.5 * p["disagreement_rad"] / p["encoder_rad_per_count"])
+    runs = []
+    for _ in range(int(p["disagreement_cycles"])):
+        _readings(rig, GOT_ALL, 0, off)
+        stages.measure(p, rig.rx, m, State.ENABLED)
+        runs.append((int(m["disagreement_run"]), m["confirmed_disagreement_rad"] > 0))
+    n = int(p["disagreement_cycles"])
+    assert runs == [(i, i >= n) for i in range(1, n + 1)]
+    _readings(rig, GOT_ALL, 0, 0)
+    stages.measure(p, rig.rx, m, State.ENABLED)
+    assert m["disagreement_run"] == 0 and m["confirmed_disagreement_rad"] == 0.0
+
+
+def test_measure_notes_each_node_once_operational(rig: Rig) -> None:
+    rig.rx["drive_nmt"] = 0x05
+    stages.measure(rig.p, rig.rx, rig.m, State.STARTING)
+    assert rig.m["seen_operational"] == 1
+    rig.rx["drive_nmt"] = 0x7F
+    rig.rx["sensor_nmt"] = 0x05
+    stages.measure(rig.p, rig.rx, rig.m, State.STARTING)
+    assert rig.m["seen_operational"] == 3  # once seen, kept: the NMT check judges leaving
+
+
+# --- commands: every command in every state ---------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("cmd", "allowed"),
+    [
+        (Command.ENABLE, {State.READY}),
+        (Command.DISABLE, {State.ENABLING, State.ENABLED, State.RUNNING, State.STOPPING}),
+        (Command.GAIT, {State.ENABLED}),
+        (Command.JOG, {State.ENABLED}),
+        (Command.STOP, {State.RUNNING}),
+        (Command.RESET, {State.FAULT}),
+        (Command.SHUTDOWN, set(range(len(STATE_NAMES)))),
+    ],
+)
+def test_command_rules(cmd: int, allowed: set[int]) -> None:
+    assert {s for s in range(len(STATE_NAMES)) if stages.command_allowed(cmd, s)} == allowed
+
+
+# the state an accepted command leaves the cycle in, and its motion
+AFTER = {
+    Command.ENABLE: (State.ENABLING, Motion.NONE),
+    Command.DISABLE: (State.DISABLING, Motion.NONE),
+    Command.GAIT: (State.RUNNING, Motion.APPROACH),
+    Command.JOG: (State.RUNNING, Motion.JOG),
+    Command.STOP: (State.STOPPING, Motion.NONE),
+    Command.RESET: (State.RESETTING, Motion.NONE),
+    Command.SHUTDOWN: (State.SHUTTING_DOWN, Motion.NONE),
+}
+
+
+@pytest.mark.parametrize("state", list(State), ids=lambda s: s.name)
+@pytest.mark.parametrize("cmd", list(Command), ids=lambda c: c.name)
+def test_every_command_in_every_state(cfg: Config, cmd: Command, state: State) -> None:
+    rig = Rig(cfg)
+    rig.c["state"] = state
+    rig.c["state_cycles"] = 17
+    rig.mo["kind"] = Motion.GAIT if state == State.RUNNING else Motion.NONE
+    rig.mb["cmd"] = cmd
+    rig.mb["arg0"] = 2.8 if cmd == Command.GAIT else math.radians(20)
+    rig.mb["arg1"] = 3 if cmd == Command.GAIT else math.radians(30)
+    rig.mb["seq"] = 1
+    before_cycle, before_motion = rig.c.copy(), rig.mo.copy()
+    before_cycle["last_seq"] = 1  # taken, refused or not
+    stages.take_command(rig.p, rig.mb, rig.c, rig.m, rig.rx, rig.mo, rig.ctl, 5, 1.0, rig.events)
+    accepted = state in ALLOWED_IN.get(cmd, ())
+    assert rig.mb["ack_seq"] == 1 and rig.c["last_seq"] == 1
+    assert rig.mb["result"] == (RESULT_ACCEPTED if accepted else RESULT_REFUSED_STATE)
+    if accepted:
+        assert (rig.c["state"], rig.mo["kind"]) == AFTER[cmd]
+    else:
+        assert (rig.c, rig.mo) == (before_cycle, before_motion)  # nothing else changed
+        assert rig.c["state"] == state and rig.c["state_cycles"] == 17
+    (event,) = rig.event_rows(Event.COMMAND)
+    assert (event["a"], event["b"], event["c"]) == (cmd, rig.mb["result"], rig.c["state"])
+    # the same seq again is no new command
+    stages.take_command(rig.p, rig.mb, rig.c, rig.m, rig.rx, rig.mo, rig.ctl, 5, 1.0, rig.events)
+    assert len(rig.event_rows(Event.COMMAND)) == 1
+
+
+def _command(rig: Rig, cmd: Command, arg0: float = 0.0, arg1: float = 0.0, t_s: float = 1.0) -> int:
+    rig.mb["cmd"] = cmd
+    rig.mb["arg0"] = arg0
+    rig.mb["arg1"] = arg1
+    rig.mb["seq"] += 1
+    stages.take_command(rig.p, rig.mb, rig.c, rig.m, rig.rx, rig.mo, rig.ctl, 77, t_s, rig.events)
+    return int(rig.mb["result"])
+
+
+def test_jog_gait_and_stop_write_their_trajectories(rig: Rig) -> None:
+    rig.c["state"] = State.ENABLED
+    rig.ctl.out[O_X1D] = math.radians(10)
+    assert _command(rig, Command.JOG, math.radians(40), math.radians(30)) == RESULT_ACCEPTED
+    assert rig.ctl.traj[0] == QUINTIC and rig.mo["target_rad"] == pytest.approx(math.radians(40))
+    # rest to rest over 30°: 15/8 · 30°/T = 30 °/s -> T = 1.875 s
+    assert rig.mo["end_s"] == pytest.approx(1.0 + 1.875)
+    rig.ctl.out[O_DX1D] = math.radians(20)  # moving at 20 °/s when the stop comes
+    assert _command(rig, Command.STOP) == RESULT_ACCEPTED
+    duration = rig.p["stop_duration_s"]
+    assert rig.mo["end_s"] == pytest.approx(1.0 + duration)
+    assert rig.mo["target_rad"] == pytest.approx(math.radians(10 + 0.5 * 20 * duration))
+    rig.c["state"] = State.ENABLED
+    assert _command(rig, Command.GAIT, 2.8, 4) == RESULT_ACCEPTED
+    assert (rig.mo["gait_cycle_s"], rig.mo["gait_cycles"], rig.mo["gait_cycles_done"]) == (
+        2.8,
+        4,
+        0,
+    )
+    assert rig.mo["target_rad"] == rig.p["gait_entry_rad"]
+
+
+def test_a_stop_never_aims_outside_the_soft_limits(rig: Rig) -> None:
+    rig.c["state"] = State.RUNNING
+    rig.ctl.out[O_X1D] = rig.p["soft_max_rad"] - 0.01
+    rig.ctl.out[O_DX1D] = 5.0
+    _command(rig, Command.STOP)
+    assert rig.mo["target_rad"] == rig.p["soft_max_rad"]
+
+
+def test_reset_clears_the_latch_and_restarts_the_watchers(rig: Rig) -> None:
+    c, m, rx = rig.c, rig.m, rig.rx
+    c["state"] = State.FAULT
+    c["fault_code"], c["fault_value"], c["fault_error_code"] = 7, 0x2310, 0x2310
+    c["overrun_streak"] = 9
+    rx["drive_emcy"], rx["sensor_emcy"] = 0x2310, 0x7300
+    m["missing_drive"], m["missing_sensor"], m["encoder_referenced"] = 5, 6, True
+    assert _command(rig, Command.RESET) == RESULT_ACCEPTED
+    assert (c["state"], c["reset_step"], c["fault_code"], c["fault_error_code"]) == (
+        State.RESETTING,
+        0,
+        0,
+        0,
+    )
+    assert (rx["drive_emcy"], rx["sensor_emcy"]) == (-1, -1)
+    assert (rx["drive_heartbeat_ns"], rx["sensor_heartbeat_ns"]) == (77, 77)
+    assert (m["missing_drive"], m["missing_sensor"], m["encoder_referenced"]) == (0, 0, False)
+    assert c["overrun_streak"] == 0
+
+
+# --- the controlword state machine -------------------------------------------------------------
+
+OE, SO, RTSO, SOD, NR, QSA, DFAULT = (
+    cia402.OPERATION_ENABLED,
+    cia402.SWITCHED_ON,
+    cia402.READY_TO_SWITCH_ON,
+    cia402.SWITCH_ON_DISABLED,
+    cia402.NOT_READY,
+    cia402.QUICK_STOP_ACTIVE,
+    cia402.FAULT,
+)
+
+
+def _walk(rig: Rig, state: State, drive_state: int, **cycle: int) -> tuple[int, int, bool]:
+    rig.c["state"] = state
+    rig.m["drive_state"] = drive_state
+    for name, value in cycle.items():
+        rig.c[name] = value
+    stages.drive_state_machine(rig.p, rig.m, rig.c, rig.mo, rig.o, rig.ctl)
+    return int(rig.o["controlword"]), int(rig.c["state"]), bool(rig.o["torque_on"])
+
+
+@pytest.mark.parametrize(
+    ("state", "drive_state", "controlword", "then"),
+    [
+        (State.STARTING, NR, 0x06, State.STARTING),
+        (State.STARTING, SOD, 0x06, State.STARTING),
+        (State.STARTING, RTSO, 0x07, State.STARTING),
+        (State.STARTING, SO, 0x07, State.READY),
+        (State.STARTING, OE, 0x07, State.STARTING),  # disable operation: no torque yet
+        (State.STARTING, DFAULT, 0x00, State.STARTING),
+        (State.READY, SO, 0x07, State.READY),
+        (State.ENABLING, SO, 0x0F, State.ENABLING),
+        (State.ENABLING, OE, 0x0F, State.ENABLED),
+        (State.ENABLED, OE, 0x0F, State.ENABLED),
+        (State.RUNNING, OE, 0x0F, State.RUNNING),
+        (State.STOPPING, OE, 0x0F, State.STOPPING),
+        (State.DISABLING, OE, 0x07, State.DISABLING),
+        (State.DISABLING, SO, 0x07, State.READY),
+        (State.SHUTTING_DOWN, OE, 0x06, State.SHUTTING_DOWN),
+        (State.SHUTTING_DOWN, RTSO, 0x06, State.STOPPED),
+    ],
+)
+def test_controlword_and_transition_by_daemon_and_drive_state(
+    rig: Rig, state: State, drive_state: int, controlword: int, then: State
+) -> None:
+    rig.m["seen"] = GOT_ALL
+    rig.m["seen_operational"] = 3
+    cw, after, torque_on = _walk(rig, state, drive_state)
+    assert (cw, after) == (controlword, then)
+    assert torque_on == (state in (State.ENABLED, State.RUNNING, State.STOPPING))
+
+
+def test_starting_waits_for_the_drive_and_both_nodes_operational(rig: Rig) -> None:
+    assert _walk(rig, State.STARTING, SO)[:2] == (0x00, State.STARTING)  # no TPDO1 yet
+    rig.m["seen"] = GOT_ALL
+    rig.m["seen_operational"] = 1
+    assert _walk(rig, State.STARTING, SO)[:2] == (0x07, State.STARTING)
+    rig.m["seen_operational"] = 3
+    assert _walk(rig, State.STARTING, SO)[:2] == (0x07, State.READY)
+
+
+def test_enabled_holds_the_angle_it_was_enabled_at(rig: Rig) -> None:
+    rig.m["angle_rad"] = 0.4
+    rig.ctl.w[:] = 1.0
+    rig.ctl.out[O_X1D] = -1.0
+    _walk(rig, State.ENABLING, OE)
+    assert rig.ctl.traj[0] == HOLD and rig.ctl.traj[1] == 0.4
+    assert rig.ctl.out[O_X1D] == 0.4 and rig.mo["target_rad"] == 0.4
+    assert not rig.ctl.w.any()  # the controller starts afresh
+
+
+def test_fault_quick_stops_then_takes_the_voltage_away(rig: Rig) -> None:
+    assert _walk(rig, State.FAULT, OE, fault_phase=0, state_cycles=0)[0] == 0x02
+    assert _walk(rig, State.FAULT, OE, state_cycles=1)[0] == 0x02
+    assert _walk(rig, State.FAULT, QSA, state_cycles=2)[0] == 0x00  # stopped: torque off
+    assert rig.c["fault_phase"] == 1
+    assert _walk(rig, State.FAULT, OE, state_cycles=3)[0] == 0x00  # and stays off
+    # a drive that never reports the quick stop: torque off after 3 cycles all the same
+    assert _walk(rig, State.FAULT, OE, fault_phase=0, state_cycles=3)[0] == 0x00
+
+
+def test_reset_makes_the_rising_edge_then_walks_to_switched_on(rig: Rig) -> None:
+    seq = [_walk(rig, State.RESETTING, DFAULT, state_cycles=i)[0] for i in range(2)]
+    assert seq == [0x00, 0x80]  # bit 7 low, then high
+    assert [_walk(rig, State.RESETTING, DFAULT, state_cycles=i)[0] for i in range(2, 6)] == [
+        0x00,
+        0x00,
+        0x80,
+        0x80,
+    ]  # still FAULT: the edge again every 4 cycles
+    assert _walk(rig, State.RESETTING, SOD)[:2] == (0x06, State.RESETTING)
+    assert _walk(rig, State.RESETTING, RTSO)[:2] == (0x07, State.RESETTING)
+    assert _walk(rig, State.RESETTING, QSA)[:2] == (0x00, State.RESETTING)
+    assert _walk(rig, State.RESETTING, SO)[:2] == (0x07, State.READY)
+
+
+def test_shutting_down_gives_up_waiting_after_the_state_timeout(rig: Rig) -> None:
+    timeout = int(rig.p["state_timeout_cycles"])
+    assert _walk(rig, State.SHUTTING_DOWN, OE, state_cycles=timeout)[1] == State.SHUTTING_DOWN
+    assert _walk(rig, State.SHUTTING_DOWN, OE, state_cycles=timeout + 1)[1] == State.STOPPED
+
+
+# --- motions ---------------------------------------------------------------------------------
+
+
+def _run(rig: Rig, t_s: float) -> None:
+    stages.run_motion(rig.p, rig.c, rig.mo, rig.ctl, t_s, rig.events)
+
+
+def test_a_gait_starts_at_the_approachs_end_counts_its_cycles_and_ends_in_a_hold(
+    rig: Rig,
+) -> None:
+    rig.c["state"] = State.ENABLED
+    _command(rig, Command.GAIT, 2.0, 2, t_s=0.0)
+    approach_end = rig.mo["end_s"]
+    _run(rig, approach_end - 0.001)
+    assert rig.mo["kind"] == Motion.APPROACH
+    _run(rig, approach_end)
+    assert rig.mo["kind"] == Motion.GAIT and rig.ctl.traj[0] == GAIT
+    assert rig.mo["end_s"] == pytest.approx(approach_end + 4.0)
+    rig.mo["tracking_now_rad"] = 0.01
+    _run(rig, approach_end + 2.001)
+    (cycle,) = rig.event_rows(Event.GAIT_CYCLE)
+    assert (cycle["a"], cycle["b"]) == (1, 0.01)
+    assert (rig.mo["gait_cycles_done"], rig.mo["tracking_last_rad"]) == (1, 0.01)
+    assert rig.mo["tracking_now_rad"] == 0.0
+    _run(rig, approach_end + 4.0)
+    assert [int(r["a"]) for r in rig.event_rows(Event.GAIT_CYCLE)] == [1, 2]
+    (done,) = rig.event_rows(Event.MOTION_DONE)
+    assert done["a"] == Motion.GAIT
+    assert (rig.c["state"], rig.mo["kind"]) == (State.ENABLED, Motion.NONE)
+    assert rig.ctl.traj[0] == HOLD and rig.ctl.traj[1] == rig.p["gait_entry_rad"]
+
+
+def test_a_jog_and_a_stop_end_in_a_hold_at_their_target(rig: Rig) -> None:
+    rig.c["state"] = State.ENABLED
+    _command(rig, Command.JOG, 0.5, 1.0, t_s=0.0)
+    rig.ctl.out[O_Z1] = -0.002
+    _run(rig, rig.mo["end_s"])
+    (done,) = rig.event_rows(Event.MOTION_DONE)
+    assert (done["a"], done["b"]) == (Motion.JOG, 0.002)
+    assert rig.c["state"] == State.ENABLED and tuple(rig.ctl.traj[:2]) == (HOLD, 0.5)
+    rig.c["state"] = State.RUNNING
+    _command(rig, Command.STOP, t_s=3.0)
+    _run(rig, rig.mo["end_s"])
+    assert rig.c["state"] == State.ENABLED and rig.ctl.traj[0] == HOLD
+    assert len(rig.event_rows(Event.MOTION_DONE)) == 1  # a stop is no motion done
+
+
+# --- control, the torque sent ---------------------------------------------------------------
+
+
+def _control(rig: Rig, state: State, got: int, t_s: float = 0.01) -> None:
+    rig.c["state"] = state
+    rig.o["torque_on"] = state in (State.ENABLED, State.RUNNING, State.STOPPING)
+    rig.m["got"] = got
+    stages.control(rig.m, rig.c, rig.mo, rig.o, rig.ctl, t_s)
+
+
+def test_control_steps_on_this_syncs_readings_and_holds_without_them(rig: Rig) -> None:
+    rig.m["angle_rad"] = 0.3  # held at 0: a torque pushes back
+    _control(rig, State.ENABLED, GOT_ALL)
+    u = rig.o["u_nm"]
+    assert u == rig.ctl.out[O_U] and u < 0 and rig.o["z1_rad"] == pytest.approx(0.3)
+    assert rig.o["desired_rad"] == rig.ctl.out[O_X1D]
+    rig.m["angle_rad"] = 0.5
+    _control(rig, State.ENABLED, GOT_TPDO1 | GOT_TPDO2)  # no angle this SYNC
+    assert rig.o["u_nm"] == u and rig.c["held_cycles"] == 1
+    rig.m["disagreement_run"] = 1  # the two angles disagree: which is wrong is not known
+    _control(rig, State.ENABLED, GOT_ALL)
+    assert rig.o["u_nm"] == u and rig.c["held_cycles"] == 2
+    _control(rig, State.READY, GOT_ALL)
+    assert (rig.o["u_nm"], rig.o["z1_rad"], rig.o["desired_rad"]) == (0.0, 0.0, 0.5)
+
+
+def test_control_records_saturation_and_the_gaits_tracking(rig: Rig) -> None:
+    rig.m["angle_rad"] = 1.0  # far from the hold at 0: saturated
+    rig.mo["kind"] = Motion.GAIT
+    _control(rig, State.RUNNING, GOT_ALL)
+    assert rig.c["saturated_cycles"] == 1
+    assert rig.mo["tracking_now_rad"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("u_nm", "expected"),
+    [(0.0, 0), (0.25, 0), (-0.74, -1), (1e9, None), (-1e9, None)],
+)
+def test_torque_output_rounds_to_per_mille_and_never_exceeds_the_limit(
+    rig: Rig, u_nm: float, expected: int | None
+) -> None:
+    p = rig.p
+    per_pm = p["nm_per_permille"]
+    rig.o["u_nm"] = u_nm * per_pm if abs(u_nm) < 1e6 else u_nm
+    permille = stages.torque_output(p, rig.o)
+    top = int(p["max_permille"])
+    assert permille == (expected if expected is not None else top * np.sign(u_nm))
+    assert abs(permille) <= top and abs(rig.o["torque_nm"]) <= rig.cfg.limits.torque_max_nm
+    assert rig.o["permille"] == permille and rig.o["torque_nm"] == permille * per_pm
+
+
+# --- bookkeeping, telemetry, status -------------------------------------------------------------
+
+
+def test_count_cycle_makes_a_state_event_and_restarts_the_states_count(rig: Rig) -> None:
+    rig.c["state"] = State.READY
+    rig.c["state_cycles"] = 5
+    stages.count_cycle(rig.c, int(State.READY), 0.1, rig.events)
+    assert (rig.c["state_cycles"], rig.c["cycles"]) == (6, 1)
+    rig.c["state"] = State.ENABLING
+    stages.count_cycle(rig.c, int(State.READY), 0.2, rig.events)
+    (event,) = rig.event_rows(Event.STATE)
+    assert (event["a"], event["b"], event["t_s"]) == (State.READY, State.ENABLING, 0.2)
+    assert (rig.c["state_cycles"], rig.c["cycles"]) == (0, 2)
+
+
+def test_a_full_event_ring_counts_the_drops(cfg: Config) -> None:
+    rig = Rig(cfg, events=2)
+    for i in range(5):
+        stages.push_event(rig.events, 0.0, Event.NMT, i, 0.0, 0, 0.0)
+    head = rig.events.head[0]
+    assert (head["written"], head["dropped"]) == (2, 3)
+    head["consumed"] = 2
+    stages.push_event(rig.events, 0.0, Event.NMT, 9, 0.0, 0, 0.0)
+    assert rig.events.rows[0]["a"] == 9  # the ring wraps
+
+
+def _publish(rig: Rig) -> None:
+    stages.publish(rig.rx, rig.m, rig.c, rig.mo, rig.o, rig.tm, rig.ctl, rig.shared)
+
+
+def test_publish_writes_the_telemetry_row_and_a_consistent_status(rig: Rig) -> None:
+    rig.c["state"], rig.c["cycles"] = State.RUNNING, 42
+    rig.m["angle_rad"], rig.m["statusword"], rig.m["got"] = math.radians(12), 0x0237, GOT_SENSOR
+    rig.o["torque_on"], rig.o["u_nm"], rig.o["permille"] = True, 3.5, 100
+    rig.tm["cycle"], rig.tm["time_s"], rig.tm["work_ns"] = 41, 0.041, 150_000
+    rig.ctl.out[O_X1D] = math.radians(11)
+    _publish(rig)
+    row = rig.telemetry.rows[0]
+    assert (row["cycle"], row["state"], row["statusword"], row["missing"]) == (
+        41,
+        State.RUNNING,
+        0x0237,
+        GOT_TPDO1 | GOT_TPDO2,
+    )
+    assert row["actual_deg"] == pytest.approx(12) and row["desired_deg"] == pytest.approx(11)
+    assert (row["u_nm"], row["work_us"]) == (3.5, 150.0)
+    st = rig.status[0]
+    assert st["seq"] == 2  # even: consistent
+    assert st["cycle"]["cycles"] == 42 and st["output"]["permille"] == 100
+    reply = status_reply(st)
+    assert (reply["state"], reply["loop_cycles"], reply["statusword"]) == (
+        "RUNNING",
+        42,
+        "0x0237",
+    )
+    assert reply["angle_deg"] == pytest.approx(12) and reply["last_work_us"] == 150.0
+
+
+def test_a_full_telemetry_ring_drops_the_row_and_counts_it(cfg: Config) -> None:
+    rig = Rig(cfg, telemetry=1)
+    _publish(rig)
+    _publish(rig)
+    head = rig.telemetry.head[0]
+    assert (head["written"], head["dropped"]) == (1, 1)
+    assert rig.status[0]["seq"] == 4  # the status is written whatever the ring
+
+
+def test_the_last_status_says_stopped(rig: Rig) -> None:
+    rig.c["state"] = State.SHUTTING_DOWN
+    _publish(rig)
+    stages.publish_stopped(rig.shared)
+    st = rig.status[0]
+    assert st["seq"] == 4 and st["cycle"]["state"] == State.STOPPED
+
+
+def test_start_receiving_clears_what_was_heard(rig: Rig) -> None:
+    rig.rx["seen"] = GOT_ALL
+    stages.start_receiving(rig.rx, 1234)
+    assert rig.rx[["drive_nmt", "sensor_nmt", "drive_emcy", "sensor_emcy"]].tolist() == (
+        -1,
+        -1,
+        -1,
+        -1,
+    )
+    assert (rig.rx["seen"], rig.rx["drive_heartbeat_ns"], rig.rx["sensor_heartbeat_ns"]) == (
+        0,
+        1234,
+        1234,
+    )
+
+
+# --- the parameters (moved from test_loop_units.py) ---------------------------------------------
+
+
+def test_loop_parameters_follow_the_config(cfg: Config) -> None:
+    from kneectl.bus.frames import WIRE_UDP_MULTICAST
+    from kneectl.daemon.engine import loop_parameters
+
+    lp = loop_parameters(cfg, WIRE_UDP_MULTICAST, 99, 16)[0]
+    assert lp["period_ns"] == 1_000_000
+    assert lp["fd"] == 99
+    per_pm = cfg.drive.joint_torque_per_permille_nm
+    assert lp["max_permille"] == math.floor(cfg.limits.torque_max_nm / per_pm)
+    assert lp["max_permille"] * per_pm <= cfg.limits.torque_max_nm
+    assert lp["velocity_rad_s_per_unit"] == pytest.approx(2 * math.pi / 60 / 50)
+    assert lp["encoder_rad_per_count"] == pytest.approx(2 * math.pi / (4096 * 50))
+    assert math.degrees(lp["gait_entry_rad"]) == pytest.approx(3.0, abs=0.1)
+    # integers are integers
+    assert lp.dtype["period_ns"] == np.int64 and lp.dtype["max_permille"] == np.int64
