@@ -58,7 +58,6 @@ loop:
 bus:                            # BRIEF §3
   interface: udp_multicast      # socketcan on the exoskeleton (channel can0)
   channel: 239.74.163.1
-  bitrate: 1000000
   drive_node_id: 1
   sensor_node_id: 2
   master_node_id: 0x7F
@@ -130,6 +129,5 @@ daemon:                         # kneectl run (docs/daemon.md)
   drive_heartbeat_consumer_ms: 50   # 0x1016: the drive faults 50 ms after the master is gone
   quick_stop_option_code: 2     # 0x605A: quick stop ramp, then SWITCH ON DISABLED
   gait_approach_speed_dps: 20.0 # the jog to the gait's start angle
-  arrived_tolerance_deg: 0.5
   max_gait_cycles: 1000
   watchdog_stale_s: 0.05

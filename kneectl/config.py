@@ -22,6 +22,7 @@ import yaml
 
 __all__ = [
     "BusConfig",
+    "Check",
     "Config",
     "ConfigError",
     "ControllerConfig",
@@ -40,10 +41,19 @@ __all__ = [
     "SimulatorConfig",
     "SubjectConfig",
     "TrajectoryConfig",
+    "between",
+    "build",
     "default_config_path",
+    "default_path",
     "edited_yaml",
+    "ge",
+    "gt",
     "load_config",
+    "one_of",
     "parse_config",
+    "parse_document",
+    "read_document",
+    "required",
 ]
 
 
@@ -59,30 +69,30 @@ class ConfigError(Exception):
         super().__init__(f"{where}{what}{problem}")
 
 
-# --- field constraints --------------------------------------------------------------------
+# --- the schema helper: field constraints (kneectl/design/config.py uses them too) ---------
 
 Check = Callable[[Any], str | None]  # returns a description of what was expected, or None
 
 
-def _gt(bound: float) -> Check:
+def gt(bound: float) -> Check:
     return lambda v: None if v > bound else f"a number > {bound:g}"
 
 
-def _ge(bound: float) -> Check:
+def ge(bound: float) -> Check:
     return lambda v: None if v >= bound else f"a number >= {bound:g}"
 
 
-def _between(lo: float, hi: float) -> Check:
+def between(lo: float, hi: float) -> Check:
     return lambda v: None if lo <= v <= hi else f"a number in [{lo:g}, {hi:g}]"
 
 
-def _one_of(*choices: str) -> Check:
+def one_of(*choices: str) -> Check:
     return lambda v: None if v in choices else "one of " + ", ".join(repr(c) for c in choices)
 
 
-def _f(check: Check | None = None, doc: str = "") -> Any:
-    """A required field with an optional value check."""
-    return dataclasses.field(metadata={"check": check, "doc": doc})
+def required(check: Check | None = None) -> Any:
+    """A required field with an optional value check (read by :func:`build`)."""
+    return dataclasses.field(metadata={"check": check})
 
 
 # --- the schema ---------------------------------------------------------------------------
@@ -92,9 +102,9 @@ def _f(check: Check | None = None, doc: str = "") -> Any:
 class Grid:
     """Evenly spaced values from ``start`` to ``stop`` inclusive."""
 
-    start: float = _f()
-    stop: float = _f()
-    count: int = _f(_ge(1))
+    start: float = required()
+    stop: float = required()
+    count: int = required(ge(1))
 
     def _check(self, path: str) -> None:
         if self.count > 1 and not self.stop > self.start:
@@ -111,23 +121,23 @@ class Grid:
 class ModelConfig:
     """The controller's knowledge of the exoskeleton link (paper eqs. 16-19, section 5.1)."""
 
-    link_mass_kg: float = _f(_gt(0))
-    link_inertia_kgm2: float = _f(_ge(0))
-    link_com_distance_m: float = _f(_gt(0))
-    gravity_mps2: float = _f(_gt(0))
-    nominal_inertia_fraction: float = _f(_between(0, 10))  # M̂ = fraction · M_r
-    nominal_gravity_fraction: float = _f(_between(0, 10))  # Ĝ = fraction · G_r
+    link_mass_kg: float = required(gt(0))
+    link_inertia_kgm2: float = required(ge(0))
+    link_com_distance_m: float = required(gt(0))
+    gravity_mps2: float = required(gt(0))
+    nominal_inertia_fraction: float = required(between(0, 10))  # M̂ = fraction · M_r
+    nominal_gravity_fraction: float = required(between(0, 10))  # Ĝ = fraction · G_r
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class RbfConfig:
     """Layout of the Gaussian RBF network of eq. 28 (see docs/controller.md)."""
 
-    enabled: bool = _f()
-    angle_centres_deg: Grid = _f()
-    velocity_centres_dps: Grid = _f()
-    angle_width_deg: float = _f(_gt(0))
-    velocity_width_dps: float = _f(_gt(0))
+    enabled: bool = required()
+    angle_centres_deg: Grid = required()
+    velocity_centres_dps: Grid = required()
+    angle_width_deg: float = required(gt(0))
+    velocity_width_dps: float = required(gt(0))
 
     @property
     def node_count(self) -> int:
@@ -138,26 +148,26 @@ class RbfConfig:
 class ControllerConfig:
     """Gains of the dynamic-surface controller (eqs. 22, 23, 27) and update law (eq. 29)."""
 
-    c1_per_s: float = _f(_gt(0))
-    c2_nms_per_rad: float = _f(_gt(0))
-    tau2_s: float = _f(_gt(0))
-    adaptation_gain: float = _f(_ge(0))  # Γ
-    sigma_modification: float = _f(_ge(0))  # θ
-    freeze_adaptation_when_saturated: bool = _f()
-    rbf: RbfConfig = _f()
+    c1_per_s: float = required(gt(0))
+    c2_nms_per_rad: float = required(gt(0))
+    tau2_s: float = required(gt(0))
+    adaptation_gain: float = required(ge(0))  # Γ
+    sigma_modification: float = required(ge(0))  # θ
+    freeze_adaptation_when_saturated: bool = required()
+    rbf: RbfConfig = required()
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class GaitConfig:
     """The normal-gait knee trajectory (kneectl/control/trajectory.py)."""
 
-    reference_speed_kph: float = _f(_gt(0))
-    reference_cycle_s: float = _f(_gt(0))
-    cycle_speed_exponent: float = _f(_between(0, 2))
-    min_angle_deg: float = _f()
-    max_angle_deg: float = _f()
-    harmonics: int = _f(_between(1, 24))
-    max_speed_kph: float = _f(_gt(0))
+    reference_speed_kph: float = required(gt(0))
+    reference_cycle_s: float = required(gt(0))
+    cycle_speed_exponent: float = required(between(0, 2))
+    min_angle_deg: float = required()
+    max_angle_deg: float = required()
+    harmonics: int = required(between(1, 24))
+    max_speed_kph: float = required(gt(0))
 
     def _check(self, path: str) -> None:
         if not self.max_angle_deg > self.min_angle_deg:
@@ -166,8 +176,8 @@ class GaitConfig:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class JogConfig:
-    default_speed_dps: float = _f(_gt(0))
-    max_speed_dps: float = _f(_gt(0))
+    default_speed_dps: float = required(gt(0))
+    max_speed_dps: float = required(gt(0))
 
     def _check(self, path: str) -> None:
         if self.default_speed_dps > self.max_speed_dps:
@@ -176,26 +186,26 @@ class JogConfig:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class TrajectoryConfig:
-    gait: GaitConfig = _f()
-    jog: JogConfig = _f()
+    gait: GaitConfig = required()
+    jog: JogConfig = required()
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class LimitsConfig:
     """The safety table of BRIEF §4, and the soft limits that commands are checked against."""
 
-    angle_min_deg: float = _f()
-    angle_max_deg: float = _f()
-    soft_angle_min_deg: float = _f()
-    soft_angle_max_deg: float = _f()
-    velocity_max_dps: float = _f(_gt(0))
-    torque_max_nm: float = _f(_gt(0))
-    encoder_disagreement_deg: float = _f(_gt(0))
-    encoder_disagreement_cycles: int = _f(_ge(1))
-    pdo_missing_cycles: int = _f(_ge(1))
-    heartbeat_lost_periods: int = _f(_ge(1))
-    tracking_error_deg: float = _f(_gt(0))
-    overruns_in_row: int = _f(_ge(1))
+    angle_min_deg: float = required()
+    angle_max_deg: float = required()
+    soft_angle_min_deg: float = required()
+    soft_angle_max_deg: float = required()
+    velocity_max_dps: float = required(gt(0))
+    torque_max_nm: float = required(gt(0))
+    encoder_disagreement_deg: float = required(gt(0))
+    encoder_disagreement_cycles: int = required(ge(1))
+    pdo_missing_cycles: int = required(ge(1))
+    heartbeat_lost_periods: int = required(ge(1))
+    tracking_error_deg: float = required(gt(0))
+    overruns_in_row: int = required(ge(1))
 
     def _check(self, path: str) -> None:
         if not self.angle_max_deg > self.angle_min_deg:
@@ -217,20 +227,19 @@ class LimitsConfig:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class LoopConfig:
-    period_s: float = _f(_between(1e-4, 1.0))
+    period_s: float = required(between(1e-4, 1.0))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class BusConfig:
     """Where the CAN bus is, as python-can spells it, and the node-ids on it (BRIEF §3)."""
 
-    interface: str = _f(_one_of("socketcan", "udp_multicast", "virtual"))
-    channel: str = _f()
-    bitrate: int = _f(_gt(0))
-    drive_node_id: int = _f(_between(1, 127))
-    sensor_node_id: int = _f(_between(1, 127))
-    master_node_id: int = _f(_between(1, 127))
-    heartbeat_period_ms: int = _f(_between(1, 65535))
+    interface: str = required(one_of("socketcan", "udp_multicast", "virtual"))
+    channel: str = required()
+    drive_node_id: int = required(between(1, 127))
+    sensor_node_id: int = required(between(1, 127))
+    master_node_id: int = required(between(1, 127))
+    heartbeat_period_ms: int = required(between(1, 65535))
 
     def _check(self, path: str) -> None:
         ids = {self.drive_node_id, self.sensor_node_id, self.master_node_id}
@@ -246,12 +255,12 @@ class BusConfig:
 class DriveConfig:
     """Motor, gear and encoder of the EPOS4 axis: joint torque ↔ per mille, counts ↔ rad."""
 
-    motor_rated_torque_nm: float = _f(_gt(0))  # 0x6076
-    max_torque_permille: int = _f(_between(1, 32767))  # 0x6072
-    gear_ratio: float = _f(_gt(0))
-    gear_efficiency: float = _f(_between(0.01, 1.0))
-    encoder_counts_per_turn: int = _f(_ge(1))  # motor shaft, quadrature counts
-    motor_rotor_inertia_kgm2: float = _f(_ge(0))
+    motor_rated_torque_nm: float = required(gt(0))  # 0x6076
+    max_torque_permille: int = required(between(1, 32767))  # 0x6072
+    gear_ratio: float = required(gt(0))
+    gear_efficiency: float = required(between(0.01, 1.0))
+    encoder_counts_per_turn: int = required(ge(1))  # motor shaft, quadrature counts
+    motor_rotor_inertia_kgm2: float = required(ge(0))
 
     @property
     def joint_torque_per_permille_nm(self) -> float:
@@ -262,38 +271,38 @@ class DriveConfig:
 class SensorConfig:
     """The CiA 406 joint angle sensor on the knee axis."""
 
-    resolution_counts_per_turn: int = _f(_ge(2))  # 0x6001
-    mounting_offset_deg: float = _f(_between(-360, 360))
-    noise_deg: float = _f(_ge(0))
+    resolution_counts_per_turn: int = required(ge(2))  # 0x6001
+    mounting_offset_deg: float = required(between(-360, 360))
+    noise_deg: float = required(ge(0))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class SubjectConfig:
     """A wearer (paper Table 1)."""
 
-    height_m: float = _f(_between(0.5, 2.5))
-    mass_kg: float = _f(_between(10, 250))
+    height_m: float = required(between(0.5, 2.5))
+    mass_kg: float = required(between(10, 250))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class PlantConfig:
     """The true physics of the exoskeleton link and the wearer's leg (simulation only)."""
 
-    link_mass_kg: float = _f(_gt(0))
-    link_inertia_kgm2: float = _f(_ge(0))
-    link_com_distance_m: float = _f(_gt(0))
-    viscous_friction_nms_per_rad: float = _f(_ge(0))
-    coulomb_friction_nm: float = _f(_ge(0))
-    end_stop_min_deg: float = _f()
-    end_stop_max_deg: float = _f()
-    end_stop_stiffness_nm_per_rad: float = _f(_ge(0))
-    end_stop_damping_nms_per_rad: float = _f(_ge(0))
-    knee_passive_stiffness_nm_per_rad: float = _f(_ge(0))
-    knee_passive_damping_nms_per_rad: float = _f(_ge(0))
-    knee_passive_rest_angle_deg: float = _f()
-    include_reflected_motor_inertia: bool = _f()
-    subject: str = _f(_one_of("none", "A", "B", "C"))
-    subjects: dict[str, SubjectConfig] = _f()
+    link_mass_kg: float = required(gt(0))
+    link_inertia_kgm2: float = required(ge(0))
+    link_com_distance_m: float = required(gt(0))
+    viscous_friction_nms_per_rad: float = required(ge(0))
+    coulomb_friction_nm: float = required(ge(0))
+    end_stop_min_deg: float = required()
+    end_stop_max_deg: float = required()
+    end_stop_stiffness_nm_per_rad: float = required(ge(0))
+    end_stop_damping_nms_per_rad: float = required(ge(0))
+    knee_passive_stiffness_nm_per_rad: float = required(ge(0))
+    knee_passive_damping_nms_per_rad: float = required(ge(0))
+    knee_passive_rest_angle_deg: float = required()
+    include_reflected_motor_inertia: bool = required()
+    subject: str = required(one_of("none", "A", "B", "C"))
+    subjects: dict[str, SubjectConfig] = required()
 
     def _check(self, path: str) -> None:
         if not self.end_stop_max_deg > self.end_stop_min_deg:
@@ -304,10 +313,10 @@ class PlantConfig:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class SimulationConfig:
-    substeps_per_period: int = _f(_between(1, 1000))
-    initial_angle_deg: float = _f()
-    cycles: int = _f(_ge(1))
-    speed_kph: float = _f(_gt(0))
+    substeps_per_period: int = required(between(1, 1000))
+    initial_angle_deg: float = required()
+    cycles: int = required(ge(1))
+    speed_kph: float = required(gt(0))
 
 
 def _octal_mode(v: Any) -> str | None:
@@ -322,26 +331,25 @@ def _octal_mode(v: Any) -> str | None:
 class DaemonConfig:
     """``kneectl run``: the control socket, telemetry, real-time settings, start-up timing."""
 
-    socket_path: str = _f()
-    socket_mode: str = _f(_octal_mode)  # octal, e.g. "0660"
-    socket_group: str = _f()  # "" keeps the daemon's own group
-    telemetry_dir: str = _f()
-    telemetry_ring_s: float = _f(_between(1.0, 600.0))
-    realtime_priority: int = _f(_between(0, 99))  # SCHED_FIFO priority; 0: do not ask
-    cpu: int = _f(_between(-1, 1023))  # the cycle thread's CPU; -1: any
-    rx_window_s: float = _f(_gt(0))
-    state_timeout_s: float = _f(_gt(0))
-    stop_duration_s: float = _f(_between(0.05, 10.0))
-    boot_timeout_s: float = _f(_gt(0))
-    sdo_timeout_s: float = _f(_gt(0))
-    drive_heartbeat_ms: int = _f(_between(1, 65535))  # 0x1017 written to the drive
-    sensor_heartbeat_ms: int = _f(_between(1, 65535))
-    drive_heartbeat_consumer_ms: int = _f(_between(1, 65535))  # 0x1016: the master's
-    quick_stop_option_code: int = _f(_between(-32768, 32767))  # 0x605A
-    gait_approach_speed_dps: float = _f(_gt(0))
-    arrived_tolerance_deg: float = _f(_gt(0))
-    max_gait_cycles: int = _f(_between(1, 100000))
-    watchdog_stale_s: float = _f(_gt(0))  # WATCHDOG=1 only if a cycle met its deadline since
+    socket_path: str = required()
+    socket_mode: str = required(_octal_mode)  # octal, e.g. "0660"
+    socket_group: str = required()  # "" keeps the daemon's own group
+    telemetry_dir: str = required()
+    telemetry_ring_s: float = required(between(1.0, 600.0))
+    realtime_priority: int = required(between(0, 99))  # SCHED_FIFO priority; 0: do not ask
+    cpu: int = required(between(-1, 1023))  # the cycle thread's CPU; -1: any
+    rx_window_s: float = required(gt(0))
+    state_timeout_s: float = required(gt(0))
+    stop_duration_s: float = required(between(0.05, 10.0))
+    boot_timeout_s: float = required(gt(0))
+    sdo_timeout_s: float = required(gt(0))
+    drive_heartbeat_ms: int = required(between(1, 65535))  # 0x1017 written to the drive
+    sensor_heartbeat_ms: int = required(between(1, 65535))
+    drive_heartbeat_consumer_ms: int = required(between(1, 65535))  # 0x1016: the master's
+    quick_stop_option_code: int = required(between(-32768, 32767))  # 0x605A
+    gait_approach_speed_dps: float = required(gt(0))
+    max_gait_cycles: int = required(between(1, 100000))
+    watchdog_stale_s: float = required(gt(0))  # WATCHDOG=1 only if a cycle met its deadline since
 
     def _check(self, path: str) -> None:
         if not self.socket_path:
@@ -352,28 +360,28 @@ class DaemonConfig:
 class SimulatorConfig:
     """``firmware-sim``: the simulated drive, sensor and leg on the bus (docs/firmware_sim.md)."""
 
-    physics_step_s: float = _f(_between(1e-6, 1e-3))  # fixed RK4 sub-step, paced by the clock
-    idle_tick_s: float = _f(_between(1e-4, 0.1))  # physics and drive tick between SYNCs
-    sync_lost_periods: int = _f(_between(1, 1000))  # no SYNC this many periods: torque to 0
-    master_heartbeat_timeout_ms: int = _f(_between(0, 65535))  # 0x1016 at boot; 0 = off
-    initial_angle_deg: float = _f(_between(-360, 360))
-    monitor_period_s: float = _f(_between(0.05, 10.0))
+    physics_step_s: float = required(between(1e-6, 1e-3))  # fixed RK4 sub-step, paced by the clock
+    idle_tick_s: float = required(between(1e-4, 0.1))  # physics and drive tick between SYNCs
+    sync_lost_periods: int = required(between(1, 1000))  # no SYNC this many periods: torque to 0
+    master_heartbeat_timeout_ms: int = required(between(0, 65535))  # 0x1016 at boot; 0 = off
+    initial_angle_deg: float = required(between(-360, 360))
+    monitor_period_s: float = required(between(0.05, 10.0))
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Config:
-    model: ModelConfig = _f()
-    controller: ControllerConfig = _f()
-    trajectory: TrajectoryConfig = _f()
-    limits: LimitsConfig = _f()
-    loop: LoopConfig = _f()
-    bus: BusConfig = _f()
-    drive: DriveConfig = _f()
-    sensor: SensorConfig = _f()
-    plant: PlantConfig = _f()
-    simulation: SimulationConfig = _f()
-    simulator: SimulatorConfig = _f()
-    daemon: DaemonConfig = _f()
+    model: ModelConfig = required()
+    controller: ControllerConfig = required()
+    trajectory: TrajectoryConfig = required()
+    limits: LimitsConfig = required()
+    loop: LoopConfig = required()
+    bus: BusConfig = required()
+    drive: DriveConfig = required()
+    sensor: SensorConfig = required()
+    plant: PlantConfig = required()
+    simulation: SimulationConfig = required()
+    simulator: SimulatorConfig = required()
+    daemon: DaemonConfig = required()
 
     def _check(self, path: str) -> None:
         period_s = self.loop.period_s
@@ -419,7 +427,7 @@ class Config:
             )
 
 
-# --- the generic builder ------------------------------------------------------------------
+# --- the schema helper: the generic builder -----------------------------------------------
 
 T = TypeVar("T")
 
@@ -432,7 +440,7 @@ def _describe(value: Any) -> str:
 def _convert(tp: Any, value: Any, path: str) -> Any:
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
-        return _build(tp, value, path)
+        return build(tp, value, path)
     if origin is dict:
         _key_type, value_type = typing.get_args(tp)
         if not isinstance(value, Mapping):
@@ -459,7 +467,7 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     raise TypeError(f"config schema has an unsupported type at {path}: {tp!r}")
 
 
-def _build(cls: type[T], data: Any, path: str) -> T:
+def build(cls: type[T], data: Any, path: str) -> T:
     where = path or "the top level"
     if not isinstance(data, Mapping):
         raise ConfigError(path, f"expected a mapping at {where}, got {_describe(data)}")
@@ -492,11 +500,11 @@ def _join(path: str, name: str) -> str:
     return f"{path}.{name}" if path else name
 
 
-# --- entry points -------------------------------------------------------------------------
+# --- the schema helper: documents -------------------------------------------------------
 
 
-def parse_config(text: str, source: str = "<string>") -> Config:
-    """Parse and validate a YAML document. Raises ConfigError naming what is wrong."""
+def parse_document(text: str, cls: type[T], source: str = "<string>") -> T:
+    """Parse a YAML document into ``cls``. Raises ConfigError naming what is wrong."""
     try:
         data = yaml.safe_load(text)
     except yaml.MarkedYAMLError as exc:
@@ -508,41 +516,57 @@ def parse_config(text: str, source: str = "<string>") -> Config:
     if data is None:
         raise ConfigError("", "the file is empty", source)
     try:
-        return _build(Config, data, "")
+        return build(cls, data, "")
     except ConfigError as exc:
         raise ConfigError(exc.key_path, exc.problem, source) from None
+
+
+def read_document(file: Path, what: str) -> str:
+    """The text of a ``what`` file ("config", "design"); any reason it cannot be read is a
+    one-line ConfigError."""
+    try:
+        return file.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("", f"{what} file not found", str(file)) from None
+    except IsADirectoryError:
+        raise ConfigError("", f"is a directory, not a {what} file", str(file)) from None
+    except PermissionError:
+        raise ConfigError(
+            "", f"{what} file is not readable (permission denied)", str(file)
+        ) from None
+    except UnicodeDecodeError:
+        raise ConfigError("", f"{what} file is not UTF-8 text", str(file)) from None
+
+
+# --- entry points -------------------------------------------------------------------------
+
+
+def parse_config(text: str, source: str = "<string>") -> Config:
+    """Parse and validate a YAML document. Raises ConfigError naming what is wrong."""
+    return parse_document(text, Config, source)
 
 
 def load_config(path: str | os.PathLike[str] | None = None) -> Config:
     """Load the configuration file at ``path`` (or the default, see default_config_path)."""
     file = Path(path) if path is not None else default_config_path()
-    try:
-        text = file.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError("", "config file not found", str(file)) from None
-    except IsADirectoryError:
-        raise ConfigError("", "is a directory, not a config file", str(file)) from None
-    except PermissionError:
-        raise ConfigError(
-            "", "config file is not readable (permission denied)", str(file)
-        ) from None
-    except UnicodeDecodeError:
-        raise ConfigError("", "config file is not UTF-8 text", str(file)) from None
-    return parse_config(text, str(file))
+    return parse_config(read_document(file, "config"), str(file))
 
 
 SOURCE_TREE_CONFIG = Path(__file__).resolve().parent.parent / "etc" / "kneectl.yaml"
 SYSTEM_CONFIG = Path("/etc/kneectl/kneectl.yaml")
 
 
-def default_config_path() -> Path:
-    """``$KNEECTL_CONFIG``, else /etc/kneectl/kneectl.yaml, else the source tree's etc/."""
-    env = os.environ.get("KNEECTL_CONFIG")
+def default_path(env_var: str, system: Path, source_tree: Path) -> Path:
+    """``$env_var``, else the system's file if it exists, else the source tree's."""
+    env = os.environ.get(env_var)
     if env:
         return Path(env)
-    if SYSTEM_CONFIG.exists():
-        return SYSTEM_CONFIG
-    return SOURCE_TREE_CONFIG
+    return system if system.exists() else source_tree
+
+
+def default_config_path() -> Path:
+    """``$KNEECTL_CONFIG``, else /etc/kneectl/kneectl.yaml, else the source tree's etc/."""
+    return default_path("KNEECTL_CONFIG", SYSTEM_CONFIG, SOURCE_TREE_CONFIG)
 
 
 def edited_yaml(source: str | os.PathLike[str], edits: Mapping[str, Any]) -> str:

@@ -19,6 +19,7 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
+from kneectl.daemon.cli import daemon_argv
 from kneectl.daemon.client import Client, connect_when_up
 
 __all__ = ["register"]
@@ -44,9 +45,9 @@ NON_REALTIME_EDITS: dict[str, object] = {
 }
 
 
-def _spawn(stack: ExitStack, args: list[str], log: Path) -> subprocess.Popen[bytes]:
+def _spawn(stack: ExitStack, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
     out = stack.enter_context(log.open("wb"))
-    proc = subprocess.Popen([sys.executable, "-m", *args], stdout=out, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
 
     def stop() -> None:
         if proc.poll() is None:
@@ -84,7 +85,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         socket_path = str(Path(tmp) / "control.sock")
         demo_config = Path(tmp) / "kneectl.yaml"
         demo_config.write_text(edited_yaml(source, NON_REALTIME_EDITS))
-        config = ["--config", str(demo_config)]
         print(f"starting firmware_sim (subject {args.subject}) and the daemon on {bus}")
         print(
             "(a machine without a real-time kernel: the demo tolerates the machine's stalls "
@@ -94,6 +94,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         _spawn(
             stack,
             [
+                sys.executable,
+                "-m",
                 "firmware_sim",
                 "--bus",
                 bus,
@@ -101,29 +103,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 args.subject,
                 "--rt-priority",
                 "50",
-                *config,
+                "--config",
+                str(demo_config),
             ],
             out / "firmware_sim.log",
         )
         time.sleep(1.0)
         daemon_log = out / "daemon.log"
-        daemon = _spawn(
-            stack,
-            [
-                "kneectl",
-                "run",
-                "--bus",
-                bus,
-                "--socket",
-                socket_path,
-                "--telemetry-dir",
-                str(out),
-                "--log-format",
-                "json",
-                *config,
-            ],
-            daemon_log,
-        )
+        daemon = _spawn(stack, daemon_argv(demo_config, bus, socket_path, out), daemon_log)
         client = stack.enter_context(
             connect_when_up(socket_path, daemon, START_TIMEOUT_S, log_path=daemon_log)
         )

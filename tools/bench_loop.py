@@ -17,6 +17,14 @@ In one run:
 
 Reported per run: SYNC period error |t_k+1 − t_k − T| (median, p99, p99.9, max), work time
 (SYNC sent → RPDO sent), missed cycles, telemetry drops and RSS. Markdown on stdout.
+
+    .venv/bin/python tools/bench_loop.py --before ../wt-base [--rounds 3] [--seconds 30]
+
+compares another checkout (its own code, in its own .venv) with this one in one run: each
+round runs each tree's ``run_daemon`` in a process of its own, the two alternating (the
+order flips every round), then times ``kneectl run`` of each from spawn to READY with a
+cold numba cache (an empty ``NUMBA_CACHE_DIR``) and warm (the same cache again), and the
+cycle's compile time the daemon logs. The machine's load average is printed with each run.
 """
 
 from __future__ import annotations
@@ -262,6 +270,150 @@ def run_daemon(
     }
 
 
+# --- before/after: two checkouts in one run ------------------------------------------------
+
+# a run that fails leaves run_daemon's server thread running: report it and leave at once
+_DRIVER = """
+import json, os, pathlib, sys, tempfile, traceback
+tree = pathlib.Path(sys.argv[1])
+sys.path[:0] = [str(tree), str(tree / "tools")]
+try:
+    from bench_loop import run_daemon
+    from kneectl.bus.spec import parse_bus
+    with tempfile.TemporaryDirectory() as tmp:
+        result = run_daemon(parse_bus(sys.argv[2]), float(sys.argv[3]), sys.argv[4], False,
+                            pathlib.Path(tmp))
+    print("RESULT " + json.dumps(result, default=float), flush=True)
+except BaseException:
+    print("ERROR " + json.dumps(traceback.format_exc()), flush=True)
+os._exit(0)
+"""
+
+
+def load_average() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def tree_python(tree: Path) -> str:
+    return str(tree / ".venv" / "bin" / "python")
+
+
+def run_daemon_of(tree: Path, spec: BusSpec, seconds: float, subject: str) -> dict[str, Any]:
+    """``tree``'s own run_daemon, in its own interpreter and venv."""
+    proc = subprocess.run(
+        [tree_python(tree), "-c", _DRIVER, str(tree), str(spec), str(seconds), subject],
+        capture_output=True,
+        text=True,
+        cwd=tree,
+        timeout=seconds + 300,
+    )
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            result: dict[str, Any] = json.loads(line[len("RESULT ") :])
+            return result
+        if line.startswith("ERROR "):
+            return {"error": json.loads(line[len("ERROR ") :]).strip().splitlines()[-1]}
+    return {"error": f"no result (exit {proc.returncode}): {proc.stderr[-500:]}"}
+
+
+def startup_of(tree: Path, spec: BusSpec, cache_dir: Path, workdir: Path) -> dict[str, float]:
+    """``kneectl run`` of ``tree`` with NUMBA_CACHE_DIR=cache_dir, against a firmware_sim
+    already up: seconds from spawn to READY, and the compile time the daemon logs."""
+    from kneectl.daemon.cli import daemon_argv
+    from kneectl.daemon.client import connect_when_up
+
+    config = workdir / "kneectl.yaml"
+    config.write_text(edited_yaml(tree / "etc" / "kneectl.yaml", NON_REALTIME_EDITS))
+    socket_path = workdir / "startup.sock"
+    log_path = workdir / "startup.log"
+    argv = [tree_python(tree), *daemon_argv(config, spec, socket_path, workdir)[1:]]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache_dir)}
+    with log_path.open("wb") as log:
+        t0 = time.monotonic()
+        daemon = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, cwd=tree, env=env)
+        try:
+            client = connect_when_up(str(socket_path), daemon, 300.0, log_path=log_path)
+            ready_s = time.monotonic() - t0
+            state = client.request({"cmd": "status"})["status"]["state"]
+            client.close()
+        finally:
+            daemon.terminate()
+            daemon.wait(30)
+    compiled = [
+        json.loads(line)["seconds"]
+        for line in log_path.read_text().splitlines()
+        if '"control cycle compiled"' in line
+    ]
+    if state != "READY" or not compiled:
+        raise RuntimeError(f"{tree}: came up in {state}:\n{log_path.read_text()[-3000:]}")
+    return {"ready_s": ready_s, "compile_s": float(compiled[0])}
+
+
+def compare(before: Path, args: argparse.Namespace, spec: BusSpec) -> int:
+    trees = {"before": before.resolve(), "after": ROOT}
+    runs: dict[str, list[dict[str, Any]]] = {"before": [], "after": []}
+    starts: dict[str, list[tuple[str, dict[str, float]]]] = {"before": [], "after": []}
+    print(f"## Before ({trees['before']}) and after ({ROOT}), in one run\n")
+    print(
+        f"Machine: {platform.node()}, {os.cpu_count()} CPUs; command: `.venv/bin/python "
+        f"{' '.join(['tools/bench_loop.py', *sys.argv[1:]])}`\n"
+    )
+    print("| round | tree | load (1, 5, 15 min) | own work p99 µs | SYNC error p99 µs | missed |")
+    print("|---|---|---|---|---|---|")
+    for r in range(args.rounds):
+        order = ("before", "after") if r % 2 == 0 else ("after", "before")
+        for name in order:
+            load = load_average()
+            run = run_daemon_of(trees[name], spec, args.seconds, args.subject)
+            if "error" in run:
+                print(f"| {r + 1} | {name} | {load} | failed: {run['error']} | | |", flush=True)
+                continue
+            runs[name].append(run)
+            print(
+                f"| {r + 1} | {name} | {load} | {run['own_us']['p99']:.1f} | "
+                f"{run['sync_error_us']['p99']:.1f} | {run['missed_cycles']} |",
+                flush=True,
+            )
+    with tempfile.TemporaryDirectory() as tmp, firmware_sim(
+        spec, args.subject, Path(tmp) / "firmware_sim.log"
+    ):
+        for name in ("before", "after", "after", "before"):
+            cache = Path(tmp) / f"numba-{name}"
+            kind = "warm" if cache.exists() else "cold"
+            cache.mkdir(exist_ok=True)
+            for _ in range(1 if kind == "cold" else args.rounds):
+                load = load_average()
+                starts[name].append((kind, startup_of(trees[name], spec, cache, Path(tmp))))
+                print(f"start-up of {name} ({kind} cache, load {load}): {starts[name][-1][1]}")
+
+    def med(name: str, key: str) -> float:
+        return float(np.median([run[key]["p99"] for run in runs[name]] or [math.nan]))
+
+    def spread(name: str, key: str) -> str:
+        values = [run[key]["p99"] for run in runs[name]] or [math.nan]
+        return f"{np.median(values):.1f} ({min(values):.1f}–{max(values):.1f})"
+
+    print("\n| | before | after | after / before |")
+    print("|---|---|---|---|")
+    for key, label in (("own_us", "own work p99, µs"), ("sync_error_us", "SYNC error p99, µs")):
+        ratio = med("after", key) / med("before", key)
+        print(f"| {label}: median (range) of {args.rounds} runs | {spread('before', key)} | "
+              f"{spread('after', key)} | {ratio:.2f} |")
+    for kind, key, label in (
+        ("cold", "compile_s", "compile, cold numba cache, s"),
+        ("cold", "ready_s", "spawn → READY, cold cache, s"),
+        ("warm", "compile_s", "compile, warm cache, s"),
+        ("warm", "ready_s", "spawn → READY, warm cache, s"),
+    ):
+        cells = []
+        for name in ("before", "after"):
+            values = [s[key] for k, s in starts[name] if k == kind]
+            cells.append(f"{np.median(values):.2f}" if values else "–")
+        print(f"| {label} | {cells[0]} | {cells[1]} | |")
+    print(f"\nload average at the end: {load_average()}")
+    return 0
+
+
 def table(rows: list[tuple[str, dict[str, float]]]) -> str:
     out = ["| | median | p99 | p99.9 | max |", "|---|---|---|---|---|"]
     for name, s in rows:
@@ -278,6 +430,8 @@ def main() -> int:
     parser.add_argument("--busy", action="store_true")
     parser.add_argument("--bus", help="INTERFACE:CHANNEL (default: a fresh udp_multicast group)")
     parser.add_argument("--subject", default="A")
+    parser.add_argument("--before", type=Path, help="another checkout to compare with, in one run")
+    parser.add_argument("--rounds", type=int, default=3, help="with --before: runs of each")
     args = parser.parse_args()
     cfg = load_config()
     pid = os.getpid() & 0xFFFF
@@ -291,6 +445,8 @@ def main() -> int:
         if args.bus
         else BusSpec("udp_multicast", f"239.202.{pid >> 8}.{pid & 0xFF}")
     )
+    if args.before:
+        return compare(args.before, args, spec)
     with tempfile.TemporaryDirectory() as tmp:
         bare = run_bare(bare_spec, cfg.loop.period_s, args.bare_seconds)
         runs = [run_daemon(spec, args.seconds, args.subject, False, Path(tmp))]

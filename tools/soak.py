@@ -44,6 +44,7 @@ from bench_loop import run_bare  # noqa: E402
 
 from kneectl.bus.spec import BusSpec  # noqa: E402
 from kneectl.config import default_config_path, edited_yaml  # noqa: E402
+from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.layout import State  # noqa: E402
 from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
@@ -165,22 +166,7 @@ def main() -> int:
         config = tmpdir / "kneectl.yaml"  # this machine's stalls are not what a soak tests
         config.write_text(edited_yaml(default_config_path(), SOAK_EDITS))
         daemon = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "kneectl",
-                "run",
-                "--config",
-                str(config),
-                "--bus",
-                str(spec),
-                "--socket",
-                sock,
-                "--telemetry-dir",
-                str(tmpdir),
-                "--log-format",
-                "json",
-            ],
+            daemon_argv(config, spec, sock, tmpdir),
             stdout=daemon_log,
             stderr=subprocess.STDOUT,
             cwd=ROOT,

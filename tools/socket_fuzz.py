@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from kneectl.config import default_config_path, edited_yaml  # noqa: E402
+from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.fuzz import requests  # noqa: E402
 from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
@@ -130,22 +131,7 @@ def main() -> int:
         time.sleep(2.0)
         path = str(tmpdir / "control.sock")
         daemon = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "kneectl",
-                "run",
-                "--config",
-                str(config),
-                "--bus",
-                bus,
-                "--socket",
-                path,
-                "--telemetry-dir",
-                str(tmpdir),
-                "--log-format",
-                "json",
-            ],
+            daemon_argv(config, bus, path, tmpdir),
             stdout=(tmpdir / "daemon.log").open("wb"),
             stderr=subprocess.STDOUT,
             cwd=ROOT,

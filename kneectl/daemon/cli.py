@@ -12,11 +12,37 @@ from typing import Any
 
 from kneectl.daemon.client import Client, DaemonUnavailableError
 
-__all__ = ["register"]
+__all__ = ["daemon_argv", "register"]
 
 DEFAULT_SOCKET = "/run/kneectl/control.sock"
 EXIT_NO_DAEMON = 1
 EXIT_REFUSED = 1
+
+
+def daemon_argv(
+    config: str | os.PathLike[str],
+    bus: object,
+    socket_path: str | os.PathLike[str],
+    telemetry_dir: str | os.PathLike[str],
+) -> list[str]:
+    """The command line of ``kneectl run`` as the tools, the demo and the tests start it: this
+    interpreter, a config file, the bus (``INTERFACE:CHANNEL`` or a BusSpec), JSON log lines."""
+    return [
+        sys.executable,
+        "-m",
+        "kneectl",
+        "run",
+        "--config",
+        str(config),
+        "--bus",
+        str(bus),
+        "--socket",
+        str(socket_path),
+        "--telemetry-dir",
+        str(telemetry_dir),
+        "--log-format",
+        "json",
+    ]
 
 
 def default_socket() -> str:
@@ -111,12 +137,19 @@ def _status_text(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _cmd_status(args: argparse.Namespace) -> int:
+def _connect(args: argparse.Namespace) -> Client | int:
+    """A client of the daemon's socket, or the exit status of there being none."""
     path = _socket(args)
     try:
-        client = Client(path)
+        return Client(path)
     except DaemonUnavailableError:
         return _no_daemon(path)
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    client = _connect(args)
+    if isinstance(client, int):
+        return client
     with client:
         if not args.watch:
             reply = client.request({"cmd": "status"})
@@ -163,11 +196,9 @@ def _cmd_jog(args: argparse.Namespace) -> int:
     body: dict[str, Any] = {"cmd": "jog", "target_deg": args.to}
     if args.speed is not None:
         body["speed_dps"] = args.speed
-    path = _socket(args)
-    try:
-        client = Client(path)
-    except DaemonUnavailableError:
-        return _no_daemon(path)
+    client = _connect(args)
+    if isinstance(client, int):
+        return client
     with client:
         reply = client.request(body)
         if not reply.get("ok"):

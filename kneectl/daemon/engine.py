@@ -19,7 +19,7 @@ import numpy as np
 
 from kneectl.bus import native
 from kneectl.bus.frames import FRAME_SIZE
-from kneectl.config import Config
+from kneectl.config import Config, DaemonConfig
 from kneectl.control import trajectory
 from kneectl.control.kernel import ControllerArrays
 from kneectl.daemon.layout import (
@@ -48,7 +48,16 @@ from kneectl.daemon.layout import (
 from kneectl.daemon.loop import run_loop
 from kneectl.daemon.safety import Check
 
-__all__ = ["CommandResult", "ControlLoop", "cycle_records", "loop_parameters"]
+__all__ = [
+    "CommandResult",
+    "ControlLoop",
+    "RealtimeSetup",
+    "controller_arrays",
+    "cycle_records",
+    "loop_parameters",
+    "realtime_setup",
+    "telemetry_rows",
+]
 
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 EVENT_RING_ROWS = 4096
@@ -143,13 +152,6 @@ def telemetry_rows(cfg: Config) -> int:
     return max(MIN_TELEMETRY_ROWS, round(cfg.daemon.telemetry_ring_s / cfg.loop.period_s))
 
 
-@dataclass(frozen=True)
-class CommandResult:
-    accepted: bool
-    result: int
-    reason: str
-
-
 @dataclass
 class RealtimeSetup:
     """What the cycle thread got of what it asked for; warnings say what it did not."""
@@ -158,6 +160,40 @@ class RealtimeSetup:
     scheduler: str = "SCHED_OTHER"
     cpu: int | None = None
     warnings: list[str] = field(default_factory=list)
+
+
+def realtime_setup(dm: DaemonConfig) -> RealtimeSetup:
+    """Make the calling thread the cycle's: timer slack 1 ns, SCHED_FIFO at
+    daemon.realtime_priority (0: not asked), pinned to daemon.cpu (-1: any)."""
+    rt = RealtimeSetup()
+    if native.set_timer_slack_ns(1):
+        rt.timer_slack_ns = 1
+    else:
+        rt.warnings.append("could not set the cycle thread's timer slack to 1 ns")
+    priority = dm.realtime_priority
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            rt.scheduler = f"SCHED_FIFO {priority}"
+        except OSError as exc:
+            rt.warnings.append(
+                f"no real-time scheduling (SCHED_FIFO {priority}: {exc.strerror}); the "
+                "cycle runs under SCHED_OTHER and its timing depends on the machine's load"
+            )
+    if dm.cpu >= 0:
+        try:
+            os.sched_setaffinity(0, {dm.cpu})
+            rt.cpu = dm.cpu
+        except OSError as exc:
+            rt.warnings.append(f"could not pin the cycle thread to CPU {dm.cpu}: {exc.strerror}")
+    return rt
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    accepted: bool
+    result: int
+    reason: str
 
 
 class ControlLoop:
@@ -211,28 +247,7 @@ class ControlLoop:
         ready.wait()
 
     def _thread_main(self, ready: threading.Event) -> None:
-        rt = self.realtime
-        if native.set_timer_slack_ns(1):
-            rt.timer_slack_ns = 1
-        else:
-            rt.warnings.append("could not set the cycle thread's timer slack to 1 ns")
-        priority = self.cfg.daemon.realtime_priority
-        if priority > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-                rt.scheduler = f"SCHED_FIFO {priority}"
-            except OSError as exc:
-                rt.warnings.append(
-                    f"no real-time scheduling (SCHED_FIFO {priority}: {exc.strerror}); the "
-                    "cycle runs under SCHED_OTHER and its timing depends on the machine's load"
-                )
-        cpu = self.cfg.daemon.cpu
-        if cpu >= 0:
-            try:
-                os.sched_setaffinity(0, {cpu})
-                rt.cpu = cpu
-            except OSError as exc:
-                rt.warnings.append(f"could not pin the cycle thread to CPU {cpu}: {exc.strerror}")
+        self.realtime = realtime_setup(self.cfg.daemon)
         ready.set()
         try:
             self.cycles_run = int(run_loop(*self._args()))

@@ -9,9 +9,11 @@ Requests (``"id"`` is optional and echoed in the reply)::
     {"cmd": "stop"}              {"cmd": "reset"}
 
 Replies: ``{"ok": true, ...}`` or ``{"ok": false, "error": "<kind>", "message": "<text>"}``.
-:func:`parse_request` checks everything that does not depend on the daemon's state; the
-state is checked by the cycle itself when it takes the command (it is the only one that
-knows it for sure), and refused with ``"error": "state"``.
+:func:`parse_request` checks everything that does not depend on the daemon's state. The
+state is checked against the commands table (kneectl/daemon/layout.py ``ALLOWED_IN``)
+twice: by the daemon before it hands the command over, naming the states it is allowed in,
+and by the cycle when it takes it (the only one that knows the state for sure); either
+refuses with ``"error": "state"``.
 """
 
 from __future__ import annotations

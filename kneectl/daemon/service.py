@@ -101,15 +101,7 @@ class Daemon:
             socket=self.socket_path,
             period_s=cfg.loop.period_s,
         )
-        try:
-            self.server = ControlServer(
-                self.socket_path,
-                int(cfg.daemon.socket_mode, 8),
-                cfg.daemon.socket_group,
-                self._handle_line,
-            )
-        except (SocketInUseError, OSError, KeyError) as exc:
-            raise StartupError(f"control socket {self.socket_path}: {exc}") from None
+        self.server = self._open_control_socket()
         self.log.info(
             "control socket listening", path=self.socket_path, mode=cfg.daemon.socket_mode
         )
@@ -160,6 +152,15 @@ class Daemon:
         gc.collect()
         gc.freeze()  # start-up's objects never need scanning again
         self.notifier.ready()
+
+    def _open_control_socket(self) -> ControlServer:
+        dm = self.cfg.daemon
+        try:
+            return ControlServer(
+                self.socket_path, int(dm.socket_mode, 8), dm.socket_group, self._handle_line
+            )
+        except (SocketInUseError, OSError, KeyError) as exc:
+            raise StartupError(f"control socket {self.socket_path}: {exc}") from None
 
     def _log_step(self, msg: str, fields: dict[str, object]) -> None:
         self.log.info(msg, **fields)

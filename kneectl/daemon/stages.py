@@ -312,71 +312,6 @@ def _move_to(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
-def apply_command(  # pragma: no cover - jitted
-    cmd: int,
-    arg0: float,
-    arg1: float,
-    p: Record,
-    c: Record,
-    m: Record,
-    rx: Record,
-    mo: Record,
-    ctl: Controller,
-    now_ns: int,
-    t_s: float,
-) -> None:
-    """What an accepted command does (layout.Command says what its arguments are)."""
-    if cmd == Command.ENABLE:
-        c.state = State.ENABLING
-        c.state_cycles = 0
-    elif cmd == Command.DISABLE:
-        c.state = State.DISABLING
-        c.state_cycles = 0
-        mo.kind = Motion.NONE
-    elif cmd == Command.JOG:
-        _move_to(mo, ctl, t_s, arg0, arg1)
-        c.state = State.RUNNING
-        mo.kind = Motion.JOG
-    elif cmd == Command.GAIT:
-        mo.gait_cycle_s = arg0
-        mo.gait_cycles = int(arg1)
-        mo.gait_cycles_done = 0
-        _move_to(mo, ctl, t_s, p.gait_entry_rad, p.approach_speed_rad_s)
-        c.state = State.RUNNING
-        mo.kind = Motion.APPROACH
-    elif cmd == Command.STOP:
-        c.state = State.STOPPING
-        mo.kind = Motion.NONE
-        x0 = ctl.out[O_X1D]
-        v0 = ctl.out[O_DX1D]
-        duration = p.stop_duration_s
-        target = min(max(x0 + 0.5 * v0 * duration, p.soft_min_rad), p.soft_max_rad)
-        write_quintic(ctl.traj, t_s, duration, x0, target, v0, ctl.out[O_DDX1D])
-        mo.target_rad = target
-        mo.end_s = t_s + duration
-    elif cmd == Command.RESET:
-        c.state = State.RESETTING
-        c.state_cycles = 0
-        c.reset_step = 0
-        c.fault_code = 0
-        c.fault_value = 0.0
-        c.fault_limit = 0.0
-        c.fault_error_code = 0
-        c.overrun_streak = 0
-        rx.drive_emcy = -1
-        rx.sensor_emcy = -1
-        rx.drive_heartbeat_ns = now_ns
-        rx.sensor_heartbeat_ns = now_ns
-        m.missing_drive = 0
-        m.missing_sensor = 0
-        m.encoder_referenced = False
-    elif cmd == Command.SHUTDOWN:
-        c.state = State.SHUTTING_DOWN
-        c.state_cycles = 0
-        mo.kind = Motion.NONE
-
-
-@njit(cache=True, nogil=True)
 def take_command(  # pragma: no cover - jitted
     p: Record,
     mb: Record,
@@ -389,16 +324,66 @@ def take_command(  # pragma: no cover - jitted
     t_s: float,
     events: Ring,
 ) -> None:
-    """A new command in the mailbox: take it if the table allows it in this state; answer."""
+    """A new command in the mailbox: if the commands table allows it in this state, do what
+    it says (layout.Command says what its arguments are); answer either way."""
     seq = mb.seq
     if seq == c.last_seq:
         return
     c.last_seq = seq
     cmd = mb.cmd
+    arg0 = mb.arg0
+    arg1 = mb.arg1
     result = RESULT_REFUSED_STATE
     if command_allowed(cmd, c.state):
         result = RESULT_ACCEPTED
-        apply_command(cmd, mb.arg0, mb.arg1, p, c, m, rx, mo, ctl, now_ns, t_s)
+        if cmd == Command.ENABLE:
+            c.state = State.ENABLING
+            c.state_cycles = 0
+        elif cmd == Command.DISABLE:
+            c.state = State.DISABLING
+            c.state_cycles = 0
+            mo.kind = Motion.NONE
+        elif cmd == Command.JOG:
+            _move_to(mo, ctl, t_s, arg0, arg1)
+            c.state = State.RUNNING
+            mo.kind = Motion.JOG
+        elif cmd == Command.GAIT:
+            mo.gait_cycle_s = arg0
+            mo.gait_cycles = int(arg1)
+            mo.gait_cycles_done = 0
+            _move_to(mo, ctl, t_s, p.gait_entry_rad, p.approach_speed_rad_s)
+            c.state = State.RUNNING
+            mo.kind = Motion.APPROACH
+        elif cmd == Command.STOP:
+            c.state = State.STOPPING
+            mo.kind = Motion.NONE
+            x0 = ctl.out[O_X1D]
+            v0 = ctl.out[O_DX1D]
+            duration = p.stop_duration_s
+            target = min(max(x0 + 0.5 * v0 * duration, p.soft_min_rad), p.soft_max_rad)
+            write_quintic(ctl.traj, t_s, duration, x0, target, v0, ctl.out[O_DDX1D])
+            mo.target_rad = target
+            mo.end_s = t_s + duration
+        elif cmd == Command.RESET:
+            c.state = State.RESETTING
+            c.state_cycles = 0
+            c.reset_step = 0
+            c.fault_code = 0
+            c.fault_value = 0.0
+            c.fault_limit = 0.0
+            c.fault_error_code = 0
+            c.overrun_streak = 0
+            rx.drive_emcy = -1
+            rx.sensor_emcy = -1
+            rx.drive_heartbeat_ns = now_ns
+            rx.sensor_heartbeat_ns = now_ns
+            m.missing_drive = 0
+            m.missing_sensor = 0
+            m.encoder_referenced = False
+        elif cmd == Command.SHUTDOWN:
+            c.state = State.SHUTTING_DOWN
+            c.state_cycles = 0
+            mo.kind = Motion.NONE
     mb.result = result
     compiler_barrier()  # the result before the acknowledgement the caller waits for
     mb.ack_seq = seq

@@ -14,7 +14,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -29,6 +28,7 @@ from canopen.objectdictionary import import_od
 
 from kneectl.bus.spec import BusSpec
 from kneectl.config import edited_yaml
+from kneectl.daemon.cli import daemon_argv
 from kneectl.daemon.client import Client, DaemonUnavailableError
 from kneectl.demo import NON_REALTIME_EDITS
 from tests.busutil import (
@@ -203,25 +203,6 @@ class DaemonProcess:
         return self.exit_code
 
 
-def daemon_command(config: Path, spec: BusSpec, socket_path: str, telemetry_dir: Path) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "kneectl",
-        "run",
-        "--config",
-        str(config),
-        "--bus",
-        str(spec),
-        "--socket",
-        socket_path,
-        "--telemetry-dir",
-        str(telemetry_dir),
-        "--log-format",
-        "json",
-    ]
-
-
 @contextmanager
 def running_daemon(
     spec: BusSpec,
@@ -237,7 +218,7 @@ def running_daemon(
     log_path = tmp_path / "daemon.log"
     log = log_path.open("wb")
     proc = subprocess.Popen(
-        daemon_command(config, spec, socket_path, telemetry_dir),
+        daemon_argv(config, spec, socket_path, telemetry_dir),
         stdout=log,
         stderr=subprocess.STDOUT,
         cwd=REPO_ROOT,

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from kneectl.bus import cia402 as C
+from kneectl.daemon.cli import daemon_argv
 from kneectl.daemon.telemetry import FLUSH_PERIOD_S
 from tests.busutil import REPO_ROOT, SimProcess
 from tests.integration.daemon_util import (
@@ -27,7 +28,6 @@ from tests.integration.daemon_util import (
     MASTER_HEARTBEAT,
     BusWatch,
     DaemonProcess,
-    daemon_command,
     daemon_config,
     needs_fast_loop,
     running_daemon,
@@ -170,7 +170,7 @@ def test_sigkill_then_restart(firmware_sim: SimProcess, tmp_path: Path, point: s
     with watching(firmware_sim.spec) as watch:
         log = (tmp_path / "killed.log").open("wb")
         proc = subprocess.Popen(
-            daemon_command(config, firmware_sim.spec, socket_path, telemetry),
+            daemon_argv(config, firmware_sim.spec, socket_path, telemetry),
             stdout=log,
             stderr=subprocess.STDOUT,
             cwd=REPO_ROOT,

@@ -189,3 +189,24 @@ def test_cli_prints_one_line_and_exits_2(tmp_path: Path, content: str | None, ne
     assert len(lines) == 1, proc.stderr
     assert needle in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("loader", ["config", "design"])
+def test_both_loaders_report_a_character_yaml_refuses_in_one_line(loader: str) -> None:
+    """kneectl/config.py's schema helper serves both files (the design loader once had its
+    own copy, which printed this error over two lines)."""
+    from kneectl.design.config import parse_design_config
+
+    parse = parse_config if loader == "config" else parse_design_config
+    with pytest.raises(ConfigError) as info:
+        parse("model: \x01\n", f"{loader}.yaml")
+    assert "\n" not in str(info.value)
+    assert str(info.value).startswith(f"{loader}.yaml: YAML error: ")
+
+
+@pytest.mark.parametrize("key", ["bus.bitrate", "daemon.arrived_tolerance_deg"])
+def test_keys_that_did_nothing_are_gone_from_the_schema(key: str) -> None:
+    """The bit rate is the interface's (systemd/80-can0.network); no code ever read the
+    jog's arrival tolerance. A file that still sets them is refused with the key's path."""
+    with pytest.raises(ConfigError, match=rf"{re.escape(key)}: unknown key"):
+        parse_config(edited(key, 1))

@@ -8,19 +8,19 @@ import re
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kneectl.bus import cia402 as C
+from kneectl.bus import cia402
 from kneectl.bus.emcy import KNOWN_CODES, describe_error_code
 
 STATES = {
-    C.NOT_READY,
-    C.SWITCH_ON_DISABLED,
-    C.READY_TO_SWITCH_ON,
-    C.SWITCHED_ON,
-    C.OPERATION_ENABLED,
-    C.QUICK_STOP_ACTIVE,
-    C.FAULT_REACTION_ACTIVE,
-    C.FAULT,
-    C.UNKNOWN,
+    cia402.NOT_READY,
+    cia402.SWITCH_ON_DISABLED,
+    cia402.READY_TO_SWITCH_ON,
+    cia402.SWITCHED_ON,
+    cia402.OPERATION_ENABLED,
+    cia402.QUICK_STOP_ACTIVE,
+    cia402.FAULT_REACTION_ACTIVE,
+    cia402.FAULT,
+    cia402.UNKNOWN,
 }
 
 
@@ -40,8 +40,8 @@ def test_any_error_code_has_a_one_line_meaning_that_starts_with_it(code: int) ->
 def test_any_statusword_decodes_to_one_state_and_only_its_state_bits_matter(
     statusword: int,
 ) -> None:
-    state = C.decode_state(statusword)
+    state = cia402.decode_state(statusword)
     assert state in STATES
-    assert C.decode_state(statusword & 0x6F) == state  # bits 0-3, 5, 6 only
-    if state == C.OPERATION_ENABLED:
+    assert cia402.decode_state(statusword & 0x6F) == state  # bits 0-3, 5, 6 only
+    if state == cia402.OPERATION_ENABLED:
         assert statusword & 0x6F == 0x27
