@@ -25,7 +25,14 @@ from numba import njit
 from kneectl.bus import cia402
 from kneectl.bus.emcy import describe_error_code
 from kneectl.bus.nmt import NmtState
-from kneectl.daemon.layout import GOT_SENSOR, GOT_TPDO1, Record, State, state_mask
+from kneectl.daemon.layout import (
+    GOT_SENSOR,
+    GOT_TPDO1,
+    TORQUE_STATES,
+    Record,
+    State,
+    state_mask,
+)
 
 __all__ = [
     "CHECKS",
@@ -129,7 +136,6 @@ FAULT_TABLE = (
         Fault.DRIVE_LEFT_OPERATION, "drive left OPERATION ENABLED on its own", "statusword"
     ),
 )
-FAULT_ROWS = {row.fault: row for row in FAULT_TABLE}
 # code -> (reason, unit of the value, configured limit's name)
 FAULTS: dict[int, tuple[str, str, str]] = {
     row.fault: (row.text, row.unit, row.config_key) for row in FAULT_TABLE
@@ -199,7 +205,6 @@ class CheckRow:
 
 # In FAULT there is nothing more to latch; SHUTTING_DOWN is on its way out.
 CHECKED = tuple(s for s in State if s not in (State.FAULT, State.SHUTTING_DOWN))
-TORQUE = (State.ENABLED, State.RUNNING, State.STOPPING)
 # the states that walk the drive through CiA 402 and wait for it to follow (a timeout)
 WALKING = (State.STARTING, State.ENABLING, State.DISABLING, State.RESETTING)
 START_TIMEOUT_FACTOR = 3  # STARTING may take this many state timeouts
@@ -262,11 +267,11 @@ CHECKS = (
         CHECKED,
         "sensor and encoder over the limit apart, disagreement_cycles in a row",
     ),
-    CheckRow(Check.TRACKING, Fault.TRACKING_ERROR, TORQUE, "|z1| above the limit"),
+    CheckRow(Check.TRACKING, Fault.TRACKING_ERROR, TORQUE_STATES, "|z1| above the limit"),
     CheckRow(
         Check.DRIVE_LEFT_OPERATION,
         Fault.DRIVE_LEFT_OPERATION,
-        TORQUE,
+        TORQUE_STATES,
         "the drive, enabled for more than 2 cycles, reports another CiA 402 state",
     ),
     CheckRow(

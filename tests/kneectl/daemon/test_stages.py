@@ -679,3 +679,9 @@ def test_loop_parameters_follow_the_config(cfg: Config) -> None:
     assert math.degrees(lp["gait_entry_rad"]) == pytest.approx(3.0, abs=0.1)
     # integers are integers
     assert lp.dtype["period_ns"] == np.int64 and lp.dtype["max_permille"] == np.int64
+
+
+def test_the_walk_table_names_a_controlword_for_every_daemon_state() -> None:
+    assert set(stages.WALKS) == set(State)
+    assert stages.CONTROLWORDS.shape == (len(State), len(cia402.STATE_NAMES))
+    assert set(np.unique(stages.CONTROLWORDS)) <= {0x00, 0x02, 0x06, 0x07, 0x0F, 0x80}
