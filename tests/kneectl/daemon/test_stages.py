@@ -685,3 +685,14 @@ def test_the_walk_table_names_a_controlword_for_every_daemon_state() -> None:
     assert set(stages.WALKS) == set(State)
     assert stages.CONTROLWORDS.shape == (len(State), len(cia402.STATE_NAMES))
     assert set(np.unique(stages.CONTROLWORDS)) <= {0x00, 0x02, 0x06, 0x07, 0x0F, 0x80}
+
+
+def test_records_handed_in_the_wrong_place_do_not_compile(rig: Rig) -> None:
+    """Each record is a type of its own: a swap fails numba's typing (which reports the field
+    the wrong record lacks as a KeyError), not a wrong value at run time."""
+    from numba.core.errors import TypingError
+
+    with pytest.raises((KeyError, TypingError), match="sensor_counts"):
+        stages.measure(rig.p, rig.m, rig.rx, 0)  # measurement and rx swapped
+    with pytest.raises((KeyError, TypingError), match="state"):
+        stages.count_cycle(rig.mo, 0, 0.0, rig.events)  # motion for cycle
