@@ -25,8 +25,6 @@ from kneectl.control.kernel import ControllerArrays
 from kneectl.daemon.layout import (
     CHECK_ROW,
     CYCLE,
-    EVENT,
-    HEAD,
     MAILBOX,
     MEASUREMENT,
     MOTION,
@@ -36,7 +34,6 @@ from kneectl.daemon.layout import (
     RX,
     STATUS,
     STATUS_PARTS,
-    TELEMETRY,
     TIMING,
     Command,
     Controller,
@@ -44,6 +41,8 @@ from kneectl.daemon.layout import (
     Io,
     Ring,
     Shared,
+    events_ring,
+    telemetry_ring,
 )
 from kneectl.daemon.loop import run_loop
 from kneectl.daemon.safety import Check
@@ -209,8 +208,8 @@ class ControlLoop:
         self.status = np.zeros(1, STATUS)
         for part, _fields, _dtype in STATUS_PARTS:  # the records as they start, until a cycle
             self.status[part] = getattr(self.records, part)
-        self.telemetry = Ring(np.zeros(telemetry_rows(cfg), TELEMETRY), np.zeros(1, HEAD))
-        self.events = Ring(np.zeros(EVENT_RING_ROWS, EVENT), np.zeros(1, HEAD))
+        self.telemetry = telemetry_ring(telemetry_rows(cfg))
+        self.events = events_ring(EVENT_RING_ROWS)
         self.shared = Shared(self.mailbox, self.status, self.telemetry, self.events)
         self.io = Io(
             addr=sock.addr,

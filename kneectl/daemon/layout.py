@@ -44,7 +44,7 @@ from typing import Any, NamedTuple, cast
 
 import numpy as np
 from llvmlite import ir  # type: ignore[import-untyped]
-from numba import types
+from numba import typeof, types
 from numba.extending import intrinsic
 
 from kneectl.bus.cia402 import STATE_NAMES as DRIVE_STATE_NAMES
@@ -434,6 +434,20 @@ HEAD = record((Field("written", I8), Field("consumed", I8), Field("dropped", I8)
 class Ring(NamedTuple):
     rows: np.ndarray  # TELEMETRY or EVENT rows
     head: np.ndarray  # one HEAD
+
+
+def events_ring(rows: int) -> Ring:
+    return Ring(np.zeros(rows, EVENT), np.zeros(1, HEAD))
+
+
+def telemetry_ring(rows: int) -> Ring:
+    return Ring(np.zeros(rows, TELEMETRY), np.zeros(1, HEAD))
+
+
+# numba's types of an event ring and of the check rows, for the explicit signatures of the
+# two functions called with many mixes of argument types (stages.push_event, safety._put)
+EVENTS_TYPE = typeof(events_ring(1))  # type: ignore[no-untyped-call]
+CHECK_ROWS_TYPE = typeof(np.zeros(1, CHECK_ROW))  # type: ignore[no-untyped-call]
 
 
 class Shared(NamedTuple):

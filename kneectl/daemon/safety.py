@@ -20,12 +20,13 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from kneectl.bus import cia402
 from kneectl.bus.emcy import describe_error_code
 from kneectl.bus.nmt import NmtState
 from kneectl.daemon.layout import (
+    CHECK_ROWS_TYPE,
     GOT_SENSOR,
     GOT_TPDO1,
     TORQUE_STATES,
@@ -132,9 +133,7 @@ FAULT_TABLE = (
     FaultRow(Fault.DRIVE_NMT_STATE, "drive left NMT operational", "heartbeat state"),
     FaultRow(Fault.SENSOR_NMT_STATE, "angle sensor left NMT operational", "heartbeat state"),
     FaultRow(Fault.BUS_SEND_FAILED, "sending on the bus failed", "frames"),
-    FaultRow(
-        Fault.DRIVE_LEFT_OPERATION, "drive left OPERATION ENABLED on its own", "statusword"
-    ),
+    FaultRow(Fault.DRIVE_LEFT_OPERATION, "drive left OPERATION ENABLED on its own", "statusword"),
 )
 # code -> (reason, unit of the value, configured limit's name)
 FAULTS: dict[int, tuple[str, str, str]] = {
@@ -208,6 +207,7 @@ CHECKED = tuple(s for s in State if s not in (State.FAULT, State.SHUTTING_DOWN))
 # the states that walk the drive through CiA 402 and wait for it to follow (a timeout)
 WALKING = (State.STARTING, State.ENABLING, State.DISABLING, State.RESETTING)
 START_TIMEOUT_FACTOR = 3  # STARTING may take this many state timeouts
+I8, F8 = types.int64, types.float64
 
 # The priority order: when two rows trip in one cycle, the upper one is latched.
 CHECKS = (
@@ -256,9 +256,7 @@ CHECKS = (
         "the sensor's heartbeat, once OPERATIONAL, says another state",
     ),
     CheckRow(Check.OVERRUNS, Fault.LOOP_OVERRUNS, CHECKED, "overruns_in_row overruns in a row"),
-    CheckRow(
-        Check.SEND_FAILED, Fault.BUS_SEND_FAILED, CHECKED, "pdo_missing_cycles sends failed"
-    ),
+    CheckRow(Check.SEND_FAILED, Fault.BUS_SEND_FAILED, CHECKED, "pdo_missing_cycles sends failed"),
     CheckRow(Check.ANGLE, Fault.ANGLE_LIMIT, CHECKED, "the sensor's angle outside the limits"),
     CheckRow(Check.VELOCITY, Fault.VELOCITY_LIMIT, CHECKED, "|velocity| above the limit"),
     CheckRow(
@@ -305,7 +303,12 @@ ANY_CHECK_STATES = state_mask(s for row in CHECKS for s in row.states)
 del _row
 
 
-@njit(cache=True, nogil=True)
+# one signature for the rows' mix of int and float values: compiled once
+@njit(
+    types.void(CHECK_ROWS_TYPE, I8, types.boolean, F8, F8, I8),
+    cache=True,
+    nogil=True,
+)
 def _put(  # pragma: no cover - jitted
     rows: np.ndarray, check: int, tripped: bool, value: float, limit: float, error_code: int
 ) -> None:

@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from kneectl.bus import cia402, layout
 from kneectl.bus.frames import (
@@ -66,6 +66,7 @@ from kneectl.control.trajectory import (
 )
 from kneectl.daemon.layout import (
     ALLOWED_MASKS,
+    EVENTS_TYPE,
     GOT_ALL,
     GOT_CONTROL_INPUTS,
     GOT_DRIVE,
@@ -103,9 +104,12 @@ __all__ = [
 ]
 
 MIN_MOTION_S = 0.2  # the shortest jog or approach
+I8, F8 = types.int64, types.float64
 
 
-@njit(cache=True, nogil=True)
+# one signature (its callers pass ints and floats, enum members and plain ints): compiled
+# once, not once per mix of argument types
+@njit(types.void(EVENTS_TYPE, F8, I8, I8, F8, I8, F8), cache=True, nogil=True)
 def push_event(  # pragma: no cover - jitted
     events: Ring, t_s: float, kind: int, a: int, b: float, c: int, d: float
 ) -> None:

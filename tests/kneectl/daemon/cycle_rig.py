@@ -11,15 +11,13 @@ from kneectl.bus.frames import FRAME_SIZE, WIRE_UDP_MULTICAST
 from kneectl.config import Config
 from kneectl.daemon.engine import controller_arrays, cycle_records, loop_parameters
 from kneectl.daemon.layout import (
-    EVENT,
-    HEAD,
     MAILBOX,
     STATUS,
-    TELEMETRY,
     Controller,
     Event,
-    Ring,
     Shared,
+    events_ring,
+    telemetry_ring,
 )
 
 
@@ -58,8 +56,8 @@ class Rig:
         self.cfg = cfg
         self.params, self.ctl = _built(cfg)
         self.records = cycle_records()
-        self.events = Ring(np.zeros(events, EVENT), np.zeros(1, HEAD))
-        self.telemetry = Ring(np.zeros(telemetry, TELEMETRY), np.zeros(1, HEAD))
+        self.events = events_ring(events)
+        self.telemetry = telemetry_ring(telemetry)
         self.mailbox = np.zeros(1, MAILBOX)
         self.status = np.zeros(1, STATUS)
         self.shared = Shared(self.mailbox, self.status, self.telemetry, self.events)

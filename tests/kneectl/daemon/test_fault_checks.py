@@ -263,7 +263,7 @@ def test_the_walk_latches_the_upper_of_any_two_rows_in_every_state(cfg: Config) 
             rows["tripped"] = False
             rows[upper]["tripped"] = rows[lower]["tripped"] = True
             want = upper if active(upper, state) else lower if active(lower, state) else -1
-            assert first_tripped(rows, state) == want, (upper, lower, state)
+            assert first_tripped(rows, int(state)) == want, (upper, lower, state)
 
 
 # --- random readings: each row is BRIEF §4's rule, the first that applies is latched ------------

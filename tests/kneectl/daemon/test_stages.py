@@ -196,57 +196,57 @@ def test_measure_references_the_encoder_to_the_sensor_and_holds_what_is_missing(
     p, m = rig.p, rig.m
     counts_30 = round(math.radians(30) / (2 * math.pi) * p["sensor_counts_per_turn"])
     _readings(rig, GOT_ALL, counts_30, 1000, rpm=600)
-    stages.measure(p, rig.rx, m, State.READY)
+    stages.measure(p, rig.rx, m, int(State.READY))
     assert math.degrees(m["angle_rad"]) == pytest.approx(30, abs=0.01)
     assert m["encoder_referenced"] and m["encoder_angle_rad"] == m["angle_rad"]
     assert m["velocity_rad_s"] == pytest.approx(600 * p["velocity_rad_s_per_unit"])
     assert m["drive_state"] == cia402.OPERATION_ENABLED and m["missing_drive"] == 0
     # the encoder moves on 100 counts: the same offset, its own angle
     _readings(rig, GOT_ALL, counts_30, 1100)
-    stages.measure(p, rig.rx, m, State.READY)
+    stages.measure(p, rig.rx, m, int(State.READY))
     moved = 100 * p["encoder_rad_per_count"]
     assert m["encoder_angle_rad"] == pytest.approx(m["angle_rad"] + moved)
     assert m["disagreement_rad"] == pytest.approx(moved)
     # nothing this cycle: angle and velocity held, both counted missing
     angle, velocity = m["angle_rad"], m["velocity_rad_s"]
     _readings(rig, 0, 0, 0, rpm=-9999)
-    stages.measure(p, rig.rx, m, State.READY)
+    stages.measure(p, rig.rx, m, int(State.READY))
     assert (m["angle_rad"], m["velocity_rad_s"]) == (angle, velocity)
     assert (m["missing_drive"], m["missing_sensor"], m["got"]) == (1, 1, 0)
     assert m["disagreement_rad"] == 0.0  # no pair of this SYNC to compare
 
 
 def test_before_the_first_pdos_nothing_is_missing_while_starting(rig: Rig) -> None:
-    stages.measure(rig.p, rig.rx, rig.m, State.STARTING)
+    stages.measure(rig.p, rig.rx, rig.m, int(State.STARTING))
     assert (rig.m["missing_drive"], rig.m["missing_sensor"]) == (0, 0)
-    stages.measure(rig.p, rig.rx, rig.m, State.READY)
+    stages.measure(rig.p, rig.rx, rig.m, int(State.READY))
     assert (rig.m["missing_drive"], rig.m["missing_sensor"]) == (1, 1)
 
 
 def test_a_disagreement_is_confirmed_after_its_cycles_in_a_row(rig: Rig) -> None:
     p, m = rig.p, rig.m
     _readings(rig, GOT_ALL, 0, 0)
-    stages.measure(p, rig.rx, m, State.ENABLED)  # referenced at 0
+    stages.measure(p, rig.rx, m, int(State.ENABLED))  # referenced at 0
     off = round(1.5 * p["disagreement_rad"] / p["encoder_rad_per_count"])
     runs = []
     for _ in range(int(p["disagreement_cycles"])):
         _readings(rig, GOT_ALL, 0, off)
-        stages.measure(p, rig.rx, m, State.ENABLED)
+        stages.measure(p, rig.rx, m, int(State.ENABLED))
         runs.append((int(m["disagreement_run"]), m["confirmed_disagreement_rad"] > 0))
     n = int(p["disagreement_cycles"])
     assert runs == [(i, i >= n) for i in range(1, n + 1)]
     _readings(rig, GOT_ALL, 0, 0)
-    stages.measure(p, rig.rx, m, State.ENABLED)
+    stages.measure(p, rig.rx, m, int(State.ENABLED))
     assert m["disagreement_run"] == 0 and m["confirmed_disagreement_rad"] == 0.0
 
 
 def test_measure_notes_each_node_once_operational(rig: Rig) -> None:
     rig.rx["drive_nmt"] = 0x05
-    stages.measure(rig.p, rig.rx, rig.m, State.STARTING)
+    stages.measure(rig.p, rig.rx, rig.m, int(State.STARTING))
     assert rig.m["seen_operational"] == 1
     rig.rx["drive_nmt"] = 0x7F
     rig.rx["sensor_nmt"] = 0x05
-    stages.measure(rig.p, rig.rx, rig.m, State.STARTING)
+    stages.measure(rig.p, rig.rx, rig.m, int(State.STARTING))
     assert rig.m["seen_operational"] == 3  # once seen, kept: the NMT check judges leaving
 
 
@@ -266,7 +266,8 @@ def test_measure_notes_each_node_once_operational(rig: Rig) -> None:
     ],
 )
 def test_command_rules(cmd: int, allowed: set[int]) -> None:
-    assert {s for s in range(len(STATE_NAMES)) if stages.command_allowed(cmd, s)} == allowed
+    allows = stages.command_allowed
+    assert {s for s in range(len(STATE_NAMES)) if allows(int(cmd), s)} == allowed
 
 
 # the state an accepted command leaves the cycle in, and its motion
