@@ -358,20 +358,27 @@ def compare(before: Path, args: argparse.Namespace, spec: BusSpec) -> int:
         f"Machine: {platform.node()}, {os.cpu_count()} CPUs; command: `.venv/bin/python "
         f"{' '.join(['tools/bench_loop.py', *sys.argv[1:]])}`\n"
     )
-    print("| round | tree | load (1, 5, 15 min) | own work p99 µs | SYNC error p99 µs | missed |")
-    print("|---|---|---|---|---|---|")
+    print(
+        "| round | tree | load (1, 5, 15 min) | own work p99 µs | own work median µs "
+        "| SYNC error p99 µs | missed |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for r in range(args.rounds):
         order = ("before", "after") if r % 2 == 0 else ("after", "before")
         for name in order:
-            load = load_average()
-            run = run_daemon_of(trees[name], spec, args.seconds, args.subject)
-            if "error" in run:
-                print(f"| {r + 1} | {name} | {load} | failed: {run['error']} | | |", flush=True)
+            for _attempt in range(3):  # a start-up into FAULT (a machine stall) is tried again
+                load = load_average()
+                run = run_daemon_of(trees[name], spec, args.seconds, args.subject)
+                if "error" not in run:
+                    break
+                print(f"| {r + 1} | {name} | {load} | failed: {run['error']} | | | |", flush=True)
+            else:
                 continue
             runs[name].append(run)
             print(
                 f"| {r + 1} | {name} | {load} | {run['own_us']['p99']:.1f} | "
-                f"{run['sync_error_us']['p99']:.1f} | {run['missed_cycles']} |",
+                f"{run['own_us']['median']:.1f} | {run['sync_error_us']['p99']:.1f} | "
+                f"{run['missed_cycles']} |",
                 flush=True,
             )
     with tempfile.TemporaryDirectory() as tmp, firmware_sim(
@@ -382,23 +389,36 @@ def compare(before: Path, args: argparse.Namespace, spec: BusSpec) -> int:
             kind = "warm" if cache.exists() else "cold"
             cache.mkdir(exist_ok=True)
             for _ in range(1 if kind == "cold" else args.rounds):
-                load = load_average()
-                starts[name].append((kind, startup_of(trees[name], spec, cache, Path(tmp))))
-                print(f"start-up of {name} ({kind} cache, load {load}): {starts[name][-1][1]}")
+                for _attempt in range(3):  # a start-up into FAULT (a machine stall): again
+                    load = load_average()
+                    try:
+                        started = startup_of(trees[name], spec, cache, Path(tmp))
+                    except RuntimeError as exc:
+                        print(f"start-up of {name} ({kind}, load {load}) failed: {exc}"[:300])
+                        continue
+                    starts[name].append((kind, started))
+                    print(f"start-up of {name} ({kind} cache, load {load}): {started}")
+                    break
 
-    def med(name: str, key: str) -> float:
-        return float(np.median([run[key]["p99"] for run in runs[name]] or [math.nan]))
+    def med(name: str, key: str, stat: str) -> float:
+        return float(np.median([run[key][stat] for run in runs[name]] or [math.nan]))
 
-    def spread(name: str, key: str) -> str:
-        values = [run[key]["p99"] for run in runs[name]] or [math.nan]
+    def spread(name: str, key: str, stat: str) -> str:
+        values = [run[key][stat] for run in runs[name]] or [math.nan]
         return f"{np.median(values):.1f} ({min(values):.1f}–{max(values):.1f})"
 
     print("\n| | before | after | after / before |")
     print("|---|---|---|---|")
-    for key, label in (("own_us", "own work p99, µs"), ("sync_error_us", "SYNC error p99, µs")):
-        ratio = med("after", key) / med("before", key)
-        print(f"| {label}: median (range) of {args.rounds} runs | {spread('before', key)} | "
-              f"{spread('after', key)} | {ratio:.2f} |")
+    for key, stat, label in (
+        ("own_us", "p99", "own work p99, µs"),
+        ("own_us", "median", "own work median, µs"),
+        ("sync_error_us", "p99", "SYNC error p99, µs"),
+    ):
+        ratio = med("after", key, stat) / med("before", key, stat)
+        print(
+            f"| {label}: median (range) of the runs | {spread('before', key, stat)} | "
+            f"{spread('after', key, stat)} | {ratio:.2f} |"
+        )
     for kind, key, label in (
         ("cold", "compile_s", "compile, cold numba cache, s"),
         ("cold", "ready_s", "spawn → READY, cold cache, s"),
