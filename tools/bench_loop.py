@@ -35,6 +35,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import socket
 import subprocess
 import sys
@@ -395,6 +396,9 @@ def compare(before: Path, args: argparse.Namespace, spec: BusSpec) -> int:
                         started = startup_of(trees[name], spec, cache, Path(tmp))
                     except RuntimeError as exc:
                         print(f"start-up of {name} ({kind}, load {load}) failed: {exc}"[:300])
+                        if kind == "cold":  # cold again: the failed start filled the cache
+                            shutil.rmtree(cache)
+                            cache.mkdir()
                         continue
                     starts[name].append((kind, started))
                     print(f"start-up of {name} ({kind} cache, load {load}): {started}")
