@@ -697,3 +697,19 @@ def test_records_handed_in_the_wrong_place_do_not_compile(rig: Rig) -> None:
         stages.measure(rig.p, rig.m, rig.rx, 0)  # measurement and rx swapped
     with pytest.raises((KeyError, TypingError), match="state"):
         stages.count_cycle(rig.mo, 0, 0.0, rig.events)  # motion for cycle
+
+
+def test_the_status_reply_has_the_keys_it_always_had() -> None:
+    from kneectl.daemon.layout import STATUS
+
+    keys = set(status_reply(np.zeros(1, STATUS)[0]))
+    service_keys = {"fault", "telemetry_drops", "telemetry_file", "uptime_s", "bus", "version"}
+    assert keys | service_keys == {
+        "state", "motion", "fault", "angle_deg", "desired_deg", "target_deg", "velocity_dps",
+        "torque_nm", "torque_actual_nm", "encoder_angle_deg", "loop_cycles", "loop_overruns",
+        "loop_missed_cycles", "last_wake_latency_us", "last_work_us", "telemetry_drops",
+        "telemetry_file", "tracking_max_abs_error_deg", "gait_cycles_done", "gait_cycles_total",
+        "drive_state", "statusword", "drive_nmt", "sensor_nmt", "emcy_count", "malformed_frames",
+        "saturated_cycles", "held_cycles", "uptime_s", "loop_time_s", "bus", "version",
+    }  # fmt: skip
+    assert not keys & service_keys
