@@ -11,19 +11,24 @@ model:                          # what the controller knows of the link (paper 5
   nominal_inertia_fraction: 0.3 # M̂_r = 0.3 M_r (paper 5.1)
   nominal_gravity_fraction: 0.4 # Ĝ_r = 0.4 G_r (paper 5.1)
 
-controller:                     # eqs. 22, 23, 27, 29; choice in docs/controller.md
-  c1_per_s: 40.0
-  c2_nms_per_rad: 40.0
-  tau2_s: 0.005
-  adaptation_gain: 4000.0       # Γ (the paper's 0.01 does not adapt in SI units: see docs)
-  sigma_modification: 0.01      # θ (paper 5.1)
-  freeze_adaptation_when_saturated: true
-  rbf:                          # eq. 28: Gaussian nodes on an angle × velocity grid
+controller:                     # eqs. 22, 23, 27, 29; why each value: docs/controller.md §5
+  c1_per_s: 20.0                # c2 > c1 (J - M̂), or the network cannot learn (checked)
+  c2_nms_per_rad: 80.0
+  tau2_s: 0.003
+  adaptation_gain: 8000.0       # Γ (the paper's 0.01 does not adapt in SI units: see docs)
+  sigma_modification: 0.0       # θ: no leakage; the projection below bounds Ŵ instead
+  weight_limit_nm: 60.0         # projection of every weight onto [-60, 60]: |f̂| ≤ 60 N·m
+  freeze_adaptation_when_saturated: true   # (and while the slew limit acts)
+  torque_slew_nm_per_ms: 5.0    # the torque changes at most this much per millisecond
+  virtual_acceleration_max_rad_s2: 30.0    # rate limit of the eq. 23 filter
+  rbf:                          # eq. 28: normalised Gaussians, angle × velocity × ẋ2d grid
     enabled: true
-    angle_centres_deg: {start: -10.0, stop: 70.0, count: 9}
+    angle_centres_deg: {start: -10.0, stop: 70.0, count: 17}
     velocity_centres_dps: {start: -250.0, stop: 250.0, count: 11}
-    angle_width_deg: 15.0
-    velocity_width_dps: 90.0
+    acceleration_centres_rad_s2: {start: -30.0, stop: 30.0, count: 7}
+    angle_width_deg: 5.0
+    velocity_width_dps: 50.0
+    acceleration_width_rad_s2: 7.0
 
 trajectory:
   gait:
@@ -33,10 +38,17 @@ trajectory:
     min_angle_deg: 0.0          # paper section 2: 0-60° range of motion
     max_angle_deg: 60.0
     harmonics: 8
-    max_speed_kph: 2.0          # above this the knee velocity passes limits.velocity_max_dps
+    max_speed_kph: 2.0          # no gait faster than this, whoever wears it; and ...
+    limit_fraction: 0.8         # ... none whose predicted peak torque or knee speed passes
+                                # 0.8 of limits.torque_max_nm / velocity_max_dps (wearer below)
   jog:
     default_speed_dps: 30.0
     max_speed_dps: 90.0
+
+wearer:                         # who wears it: every gait is checked against this leg before
+  worn: true                    # it starts (false: the exoskeleton alone, on the bench)
+  height_m: 1.75                # subject A of paper Table 1; shank and foot from Winter's
+  mass_kg: 75.0                 # table (kneectl/anthropometry.py)
 
 limits:                         # BRIEF §4
   angle_min_deg: -5.0

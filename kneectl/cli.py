@@ -8,6 +8,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from kneectl.config import ConfigError, load_config
 
@@ -50,12 +51,29 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"expected 0 or more, got {text}")
+    return value
+
+
+EXIT_REFUSED = 1  # the gait is inadmissible (as the daemon would refuse it)
+
+
 def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "simulate",
-        help="closed-loop simulation of the paper's section 5.1 (controller + plant, one process)",
+        help="closed-loop simulation: the adaptive controller against firmware_sim's plant",
         description="Run the adaptive controller at the loop period against the true plant "
-        "(RK4 under zero-order-hold torque) and report the tracking error.",
+        "(RK4 under zero-order-hold torque) and report the tracking error and what the RBF "
+        "network learned. The plant is firmware_sim's unless --ideal: the drive train, one "
+        "period of bus delay, the readings quantised as the bus carries them. A gait the "
+        "daemon would refuse (predicted torque or knee speed above the configured fraction "
+        "of the limits) is refused here too, unless --force.",
     )
     p.add_argument(
         "--config",
@@ -74,53 +92,117 @@ def _add_simulate(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     )
     p.add_argument("--no-rbf", action="store_true", help="ablation: f̂ = 0, no adaptation")
     p.add_argument(
-        "--drive-train",
+        "--ideal",
         action="store_true",
-        help="add the reflected motor inertia and gear friction to the plant",
+        help="the paper's plant: no drive train, no bus delay, exact readings",
     )
     p.add_argument(
         "--delay-cycles",
         type=_non_negative_int,
-        default=0,
-        help="torque reaches the plant this many periods late (the bus: 1)",
+        help="torque reaches the plant this many periods late (default: 1, the bus; "
+        "0 with --ideal)",
+    )
+    p.add_argument(
+        "--sensor-noise-deg",
+        type=_non_negative_float,
+        help="Gaussian noise on the measured angle, ° (default: config sensor.noise_deg)",
+    )
+    p.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's section 5.1: Γ = 0.01, θ = 0.01, the bare link (subject none), "
+        "1 km/h, the ideal plant (explicit options still apply)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="run a gait the daemon would refuse (research only: the figures say so)",
     )
     p.add_argument("--out", type=Path, help="write samples.csv, summary.json and PNGs here")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.set_defaults(func=_cmd_simulate)
 
 
-def _simulate_report(s: dict[str, object]) -> str:
+def _simulate_report(s: dict[str, Any]) -> str:
     def deg(key: str) -> str:
         value = s[key]
         return f"{value:.3f}°" if isinstance(value, float) else "n/a (one cycle)"
 
+    def number(value: object, unit: str) -> str:
+        return f"{value:.3f} {unit}" if isinstance(value, float) else "n/a"
+
     torque_after = s["max_abs_torque_nm_after_first_cycle"]
     after = f"{torque_after:.1f} N·m" if isinstance(torque_after, float) else "n/a"
-    return (
-        f"{s['cycles']} gait cycles of {s['cycle_s']:.3f} s at {s['speed_kph']:g} km/h, "
-        f"subject {s['subject']}, RBF {'on' if s['rbf'] else 'off'}: {s['samples']} samples\n"
-        f"  after the first cycle: max |e| = {deg('max_abs_error_deg_after_first_cycle')}, "
-        f"RMS e = {deg('rms_error_deg_after_first_cycle')}\n"
-        f"  last cycle: max |e| = {deg('max_abs_error_deg_last_cycle')}\n"
-        f"  max |u| = {s['max_abs_torque_nm']:.1f} N·m ({after} after the first cycle; "
-        f"limit {s['torque_limit_nm']:g} N·m)"
+    plant = s["plant"]
+    kind = (
+        f"drive train {'on' if plant['drive_train'] else 'off'}, "
+        f"{plant['delay_cycles']} period(s) of delay, "
+        f"readings {'quantised' if plant['quantised'] else 'exact'}"
     )
+    feasibility = s["feasibility"]
+    lines = [
+        f"{s['cycles']} gait cycles of {s['cycle_s']:.3f} s at {s['speed_kph']:g} km/h, "
+        f"subject {s['subject']}, RBF {'on' if s['rbf'] else 'off'} "
+        f"(Γ = {s['adaptation_gain']:g}, θ = {s['sigma_modification']:g}): "
+        f"{s['samples']} samples",
+        f"  plant: {kind}",
+    ]
+    if feasibility["forced"]:
+        lines.append(f"  FORCED (the daemon would refuse it): {feasibility['reason']}")
+    per_cycle = s["per_cycle_max_abs_error_deg"]
+    shown = ", ".join(f"{e:.3f}" for e in per_cycle[:12]) + (" ..." if len(per_cycle) > 12 else "")
+    lines += [
+        f"  after the first cycle: max |e| = {deg('max_abs_error_deg_after_first_cycle')}, "
+        f"RMS e = {deg('rms_error_deg_after_first_cycle')}",
+        f"  max |e| per cycle (°): {shown}",
+        f"  last cycle: max |e| = {deg('max_abs_error_deg_last_cycle')}, "
+        f"RMS(f̂ - f)/RMS(f) = {number(s['f_residual_rms_ratio_last_cycle'], '')}".rstrip(),
+        f"  max |u| = {s['max_abs_torque_nm']:.1f} N·m ({after} after the first cycle; "
+        f"limit {s['torque_limit_nm']:g} N·m), torque above 8 Hz after the first cycle: "
+        f"{number(s['torque_hf_rms_nm_after_first_cycle'], 'N·m RMS')}",
+    ]
+    return "\n".join(lines)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from kneectl.simulate import run_simulation, write_csv
+    from kneectl.simulate import (
+        InadmissibleGaitError,
+        PlantOptions,
+        paper_config,
+        run_simulation,
+        write_csv,
+    )
 
     cfg = load_config(args.config)
+    subject, speed = args.subject, args.speed_kph
+    ideal = args.ideal
+    if args.paper:
+        cfg = paper_config(cfg)
+        subject = "none" if subject is None else subject
+        speed = 1.0 if speed is None else speed
+        ideal = True
+    base = PlantOptions.ideal() if ideal else PlantOptions()
+    plant = PlantOptions(
+        drive_train=base.drive_train,
+        delay_cycles=base.delay_cycles if args.delay_cycles is None else args.delay_cycles,
+        quantised=base.quantised,
+        sensor_noise_deg=base.sensor_noise_deg
+        if args.sensor_noise_deg is None
+        else args.sensor_noise_deg,
+    )
     try:
         result = run_simulation(
             cfg,
             cycles=args.cycles,
-            speed_kph=args.speed_kph,
-            subject=args.subject,
+            speed_kph=speed,
+            subject=subject,
             rbf_enabled=False if args.no_rbf else None,
-            drive_train=args.drive_train,
-            torque_delay_cycles=args.delay_cycles,
+            plant=plant,
+            force=args.force,
         )
+    except InadmissibleGaitError as exc:
+        print(f"kneectl simulate: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     except ValueError as exc:
         print(f"kneectl simulate: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -40,6 +40,7 @@ __all__ = [
     "SimulatorConfig",
     "SubjectConfig",
     "TrajectoryConfig",
+    "WearerConfig",
     "default_config_path",
     "edited_yaml",
     "load_config",
@@ -121,29 +122,48 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class RbfConfig:
-    """Layout of the Gaussian RBF network of eq. 28 (see docs/controller.md)."""
+    """Layout of the normalised Gaussian RBF network of eq. 28 (docs/controller.md §4):
+    nodes on an angle × velocity × virtual-acceleration grid, each width the Gaussian's b
+    for each of the inputs that compare with that centre."""
 
     enabled: bool = _f()
     angle_centres_deg: Grid = _f()
     velocity_centres_dps: Grid = _f()
+    acceleration_centres_rad_s2: Grid = _f()
     angle_width_deg: float = _f(_gt(0))
     velocity_width_dps: float = _f(_gt(0))
+    acceleration_width_rad_s2: float = _f(_gt(0))
+
+    def _check(self, path: str) -> None:
+        for name in ("angle_centres_deg", "velocity_centres_dps", "acceleration_centres_rad_s2"):
+            if getattr(self, name).count < 2:
+                raise ConfigError(
+                    f"{path}.{name}.count", "expected at least 2 centres (a grid needs a spacing)"
+                )
 
     @property
     def node_count(self) -> int:
-        return self.angle_centres_deg.count * self.velocity_centres_dps.count
+        return (
+            self.angle_centres_deg.count
+            * self.velocity_centres_dps.count
+            * self.acceleration_centres_rad_s2.count
+        )
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class ControllerConfig:
-    """Gains of the dynamic-surface controller (eqs. 22, 23, 27) and update law (eq. 29)."""
+    """Gains of the dynamic-surface controller (eqs. 22, 23, 27), the update law (eq. 29) and
+    what bounds them at the actuator's limits (docs/controller.md §3, §5)."""
 
     c1_per_s: float = _f(_gt(0))
     c2_nms_per_rad: float = _f(_gt(0))
     tau2_s: float = _f(_gt(0))
     adaptation_gain: float = _f(_ge(0))  # Γ
-    sigma_modification: float = _f(_ge(0))  # θ
-    freeze_adaptation_when_saturated: bool = _f()
+    sigma_modification: float = _f(_ge(0))  # θ, on the nodes the gait passes
+    weight_limit_nm: float = _f(_gt(0))  # projection: every |Ŵ_i| ≤ this, so |f̂| ≤ this
+    freeze_adaptation_when_saturated: bool = _f()  # also while slew-limited
+    torque_slew_nm_per_ms: float = _f(_gt(0))
+    virtual_acceleration_max_rad_s2: float = _f(_gt(0))  # rate limit of the eq. 23 filter
     rbf: RbfConfig = _f()
 
 
@@ -158,6 +178,9 @@ class GaitConfig:
     max_angle_deg: float = _f()
     harmonics: int = _f(_between(1, 24))
     max_speed_kph: float = _f(_gt(0))
+    # a gait is admitted only if its predicted peak torque and knee speed stay within this
+    # fraction of limits.torque_max_nm and limits.velocity_max_dps (BRIEF §2, §4)
+    limit_fraction: float = _f(_between(0.05, 1.0))
 
     def _check(self, path: str) -> None:
         if not self.max_angle_deg > self.min_angle_deg:
@@ -276,6 +299,17 @@ class SubjectConfig:
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
+class WearerConfig:
+    """Who wears the exoskeleton: the daemon predicts each gait's peak torque with this leg
+    (kneectl/control/feasibility.py; shank and foot from Winter's table). ``worn: false`` is
+    the exoskeleton alone on the bench; height and mass are then not used."""
+
+    worn: bool = _f()
+    height_m: float = _f(_between(0.5, 2.5))
+    mass_kg: float = _f(_between(10, 250))
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
 class PlantConfig:
     """The true physics of the exoskeleton link and the wearer's leg (simulation only)."""
 
@@ -365,6 +399,7 @@ class Config:
     model: ModelConfig = _f()
     controller: ControllerConfig = _f()
     trajectory: TrajectoryConfig = _f()
+    wearer: WearerConfig = _f()
     limits: LimitsConfig = _f()
     loop: LoopConfig = _f()
     bus: BusConfig = _f()
@@ -403,6 +438,7 @@ class Config:
                 f"must be at least the loop period ({self.loop.period_s:g} s): "
                 "a filter faster than the loop is not a filter",
             )
+        self._check_adaptation_condition()
         timeout_ms = self.simulator.master_heartbeat_timeout_ms
         if 0 < timeout_ms <= self.bus.heartbeat_period_ms:
             raise ConfigError(
@@ -416,6 +452,27 @@ class Config:
                 "limits.torque_max_nm",
                 f"exceeds what the drive can give ({drive_max_nm:.1f} N·m at "
                 f"drive.max_torque_permille = {self.drive.max_torque_permille})",
+            )
+
+
+    def _check_adaptation_condition(self) -> None:
+        """The network learns only if the error it learns from, z2, is a strictly positive
+        real filtering of its own error: c2 > c1 (J - M̂), J the inertia the axis moves
+        (docs/controller.md §3). Checked for the configured wearer."""
+        from kneectl.control.feasibility import axis_model  # the model needs this module
+
+        inertia_kgm2 = axis_model(self, self.wearer).inertia_kgm2
+        nominal_kgm2 = self.model.nominal_inertia_fraction * (
+            self.model.link_mass_kg * self.model.link_com_distance_m**2
+            + self.model.link_inertia_kgm2
+        )
+        bound = self.controller.c1_per_s * (inertia_kgm2 - nominal_kgm2)
+        if self.controller.rbf.enabled and not self.controller.c2_nms_per_rad > bound:
+            raise ConfigError(
+                "controller.c2_nms_per_rad",
+                f"must exceed c1 × (J − M̂) = {bound:.1f} N·m·s/rad for the configured wearer "
+                f"(J = {inertia_kgm2:.2f} kg·m²), or the RBF network cannot learn "
+                "(docs/controller.md §3)",
             )
 
 

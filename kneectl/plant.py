@@ -27,7 +27,14 @@ from kneectl.anthropometry import leg_segments
 from kneectl.config import Config
 from kneectl.control.model import gravity_moment_nm, inertia_about_knee_kgm2
 
-__all__ = ["PlantDescription", "acceleration", "advance", "describe_plant", "plant_vector"]
+__all__ = [
+    "PlantDescription",
+    "acceleration",
+    "advance",
+    "describe_plant",
+    "plant_vector",
+    "required_torque_nm",
+]
 
 # plant vector indices
 K_INERTIA = 0  # kg·m²
@@ -47,18 +54,33 @@ COULOMB_SMOOTHING_RAD_S = 0.02
 
 
 @njit(cache=True, nogil=True)
+def _resisting_nm(pp: np.ndarray, angle: float, velocity: float) -> float:  # pragma: no cover
+    """Every torque but the inertial one: gravity, passive knee, friction, end stops."""
+    tau = pp[K_GRAVITY] * math.sin(angle)
+    tau += pp[K_STIFFNESS] * (angle - pp[K_REST]) + pp[K_DAMPING] * velocity
+    tau += pp[K_COULOMB] * math.tanh(velocity / pp[K_COULOMB_VELOCITY])
+    if angle < pp[K_STOP_MIN]:
+        tau += pp[K_STOP_STIFFNESS] * (angle - pp[K_STOP_MIN]) + pp[K_STOP_DAMPING] * velocity
+    elif angle > pp[K_STOP_MAX]:
+        tau += pp[K_STOP_STIFFNESS] * (angle - pp[K_STOP_MAX]) + pp[K_STOP_DAMPING] * velocity
+    return float(tau)
+
+
+@njit(cache=True, nogil=True)
 def acceleration(
     pp: np.ndarray, angle: float, velocity: float, torque_nm: float
 ) -> float:  # pragma: no cover
     """θ̈ (rad/s²) for the given state and joint torque."""
-    tau = torque_nm - pp[K_GRAVITY] * math.sin(angle)
-    tau -= pp[K_STIFFNESS] * (angle - pp[K_REST]) + pp[K_DAMPING] * velocity
-    tau -= pp[K_COULOMB] * math.tanh(velocity / pp[K_COULOMB_VELOCITY])
-    if angle < pp[K_STOP_MIN]:
-        tau -= pp[K_STOP_STIFFNESS] * (angle - pp[K_STOP_MIN]) + pp[K_STOP_DAMPING] * velocity
-    elif angle > pp[K_STOP_MAX]:
-        tau -= pp[K_STOP_STIFFNESS] * (angle - pp[K_STOP_MAX]) + pp[K_STOP_DAMPING] * velocity
-    return float(tau / pp[K_INERTIA])
+    return float((torque_nm - _resisting_nm(pp, angle, velocity)) / pp[K_INERTIA])
+
+
+@njit(cache=True, nogil=True)
+def required_torque_nm(
+    pp: np.ndarray, angle: float, velocity: float, acceleration_rad_s2: float
+) -> float:  # pragma: no cover
+    """The joint torque that gives θ̈ = ``acceleration_rad_s2`` in this state (the inverse of
+    :func:`acceleration`): what `kneectl simulate` compares the controller's model with."""
+    return float(pp[K_INERTIA] * acceleration_rad_s2 + _resisting_nm(pp, angle, velocity))
 
 
 @njit(cache=True, nogil=True)

@@ -1,30 +1,39 @@
 """The fused per-cycle controller step: one numba call, preallocated arrays, no allocation.
 
-One call of :func:`control_step` does, in this order (paper section 4.2):
+One call of :func:`control_step` does, in this order (paper section 4.2, docs/controller.md):
 
 1. desired trajectory x1d, ẋ1d, ẍ1d at time t                        (trajectory.evaluate)
 2. z1 = x1 - x1d                                                      (eq. 21)
 3. x̄2 = -c1 z1 + ẋ1d                                                  (eq. 22)
+   limited to ±limits.velocity_max_dps: the command filter never asks for more
 4. first-order filter τ2 ẋ2d + x2d = x̄2, x2d(0) = x̄2(0)                (eq. 23)
-   ẋ2d = (x̄2 - x2d)/τ2 now; x2d advances by the exact zero-order-hold solution
-   x2d ← x2d + (1 - e^(-T/τ2)) (x̄2 - x2d), stable for every T/τ2
+   over one period of a held x̄2 the filter moves by (1 - e^(-T/τ2))(x̄2 - x2d) exactly;
+   ẋ2d is that step over T (the rate the plant must follow over the coming period),
+   limited to ±virtual_acceleration_max
 5. z2 = x2 - x2d                                                      (eq. 24)
-6. f̂ = Ŵᵀ φ2(x1, x2, x1d, ẋ1d, x2d), Gaussian basis                    (eq. 28)
+6. f̂ = Ŵᵀ φ2(x1, x2, x1d, ẋ1d, x2d), normalised Gaussian basis        (eq. 28)
 7. u = -c2 z2 + M̂ ẋ2d + Ĉ x2d + Ĝ(x1) + f̂, with Ĉ = C_r = 0            (eq. 27)
-8. saturation |u| ≤ u_max (the torque actually sent)
-9. Ŵ̇ = -Γ(φ2 z2 + θ Ŵ), semi-implicit Euler over one period            (eq. 29)
-   Ŵ ← (Ŵ - TΓ φ2 z2)/(1 + TΓθ): the σ-leakage can never flip the sign of Ŵ.
-   While saturated the update can be frozen (anti-windup, config).
+8. u saturated at ±u_max and slew-limited to ±Δ per period around the previous u
+9. Ŵ̇ = -Γ(φ2 z2 + θ Ŵ), semi-implicit Euler over one period, each weight then projected
+   onto [-W_max, W_max]                                                (eq. 29)
+   Ŵ_i ← clip((Ŵ_i - TΓ φ_i z2)/(1 + TΓθ φ_i), ±W_max). While the torque is limited
+   (saturated or slew-limited) the update can be frozen (anti-windup, config).
 
-The Gaussian basis over the five inputs has its centres on a grid of angle values θ_a and
-velocity values ω_v, each centre being (θ_a, ω_v, θ_a, ω_v, ω_v) for the inputs
-(x1, x2, x1d, ẋ1d, x2d). Such a Gaussian factors exactly:
+The basis. The nodes lie on a grid of angle values θ_a, velocity values ω_v and virtual
+acceleration values α_l. Node (a, v, l) is the Gaussian of the five inputs
 
-    φ_av = exp(-[(x1-θ_a)² + (x1d-θ_a)²]/(2b_θ²))
-         · exp(-[(x2-ω_v)² + (ẋ1d-ω_v)² + (x2d-ω_v)²]/(2b_ω²))
+    φ_avl ∝ exp(-[(x1-θ_a)² + (x1d-θ_a)²]/(2b_θ²) - [(x2-ω_v)² + (ẋ1d-ω_v)² + (x2d-ω_v)²]/(2b_ω²)
+                - (ẋ2d - α_l)²/(2b_α²)),
 
-so a step costs n_θ + n_ω exponentials, not n_θ·n_ω. The tests check this against the plain
-five-dimensional Gaussian of a numpy reference.
+ẋ2d being the linear function of the inputs (x̄2(x1, x1d, ẋ1d) - x2d)(1 - e^(-T/τ2))/T.
+The basis is normalised (Σφ = 1), so f̂ interpolates the weights and |f̂| ≤ W_max. Such a
+Gaussian factors exactly, and normalised, the factors that do not depend on the centre
+cancel: φ_avl = A_a(m_θ) V_v(m_ω) C_l(ẋ2d), each a normalised one-dimensional Gaussian of a
+mean, m_θ = (x1 + x1d)/2 and m_ω = (x2 + ẋ1d + x2d)/3. Each factor is evaluated on the
+2·RBF_WINDOW + 1 nodes around its nearest centre (the rest weigh less than e⁻⁶ of the
+nearest at the configured widths, docs/controller.md §4), so a step costs 15 exponentials
+and 125 weights, whatever the grid's size. The tests check this against a numpy reference
+that evaluates the five-dimensional Gaussian of every node.
 """
 
 from __future__ import annotations
@@ -38,7 +47,10 @@ from kneectl.config import Config
 from kneectl.control.model import nominal_model
 from kneectl.control.trajectory import evaluate
 
-__all__ = ["ControllerArrays", "control_step", "rbf_centres"]
+__all__ = ["RBF_WINDOW", "ControllerArrays", "control_step", "reset_controller"]
+
+RBF_WINDOW = 2  # nodes each side of the nearest centre, in each of the three directions
+_WIDTH = 2 * RBF_WINDOW + 1
 
 # --- parameter vector p ---------------------------------------------------------------------
 P_C1 = 0  # 1/s
@@ -52,12 +64,18 @@ P_M_HAT = 7  # kg·m²
 P_G_HAT = 8  # N·m, Ĝ = P_G_HAT · sin x1
 P_TORQUE_MAX = 9  # N·m
 P_RBF_ON = 10  # 1.0 / 0.0
-P_FREEZE_WHEN_SATURATED = 11  # 1.0 / 0.0
-P_INV_2B2_ANGLE = 12  # 1/(2 b_θ²), 1/rad²
-P_INV_2B2_VELOCITY = 13  # 1/(2 b_ω²), s²/rad²
-P_N_ANGLE = 14
-P_N_VELOCITY = 15
-P_GRID = 16  # n_θ angle centres (rad), then n_ω velocity centres (rad/s)
+P_FREEZE_WHEN_SATURATED = 11  # 1.0 / 0.0: no update while the torque is limited
+P_WEIGHT_LIMIT = 12  # N·m, the projection's bound on every |Ŵ_i|
+P_SLEW_PER_PERIOD = 13  # N·m the torque may change in one period
+P_VELOCITY_MAX = 14  # rad/s, bound on the virtual control x̄2
+P_ACCELERATION_MAX = 15  # rad/s², bound on ẋ2d
+# three grids, each (first centre, spacing Δ, count, 2kΔ, kΔ², exp(-2kΔ²)) for the factor
+# exp(-k (m - centre)²)
+P_GRID_ANGLE = 16  # rad; m = (x1 + x1d)/2, k = 1/b_θ²
+P_GRID_VELOCITY = 22  # rad/s; m = (x2 + ẋ1d + x2d)/3, k = 3/(2 b_ω²)
+P_GRID_ACCELERATION = 28  # rad/s²; m = ẋ2d, k = 1/(2 b_α²)
+GRID_SLOTS = 6
+P_SIZE = 34
 
 # --- input vector (written by the caller each cycle) ----------------------------------------
 I_TIME_S = 0  # trajectory time, s
@@ -68,23 +86,86 @@ INPUT_SIZE = 3
 # --- state vector s -------------------------------------------------------------------------
 S_X2D = 0  # filter state x2d, rad/s
 S_INITIALISED = 1  # 0.0 until the first step has set x2d(0) = x̄2(0)
-STATE_SIZE = 2
+S_U_PREV = 2  # N·m, the torque of the previous step (the slew limit's reference)
+STATE_SIZE = 3
 
 # --- output vector out ----------------------------------------------------------------------
 O_X1D = 0  # rad
 O_DX1D = 1  # rad/s
 O_DDX1D = 2  # rad/s²
 O_Z1 = 3  # rad
-O_X2BAR = 4  # rad/s
+O_X2BAR = 4  # rad/s (before the command filter's velocity bound)
 O_X2D = 5  # rad/s (the filter output used in this step)
 O_DX2D = 6  # rad/s²
 O_Z2 = 7  # rad/s
 O_F_HAT = 8  # N·m
-O_U_REQUEST = 9  # N·m, before saturation
-O_U = 10  # N·m, saturated: the torque to send
-O_SATURATED = 11  # 1.0 when |u| was limited
+O_U_REQUEST = 9  # N·m, before saturation and slew limit
+O_U = 10  # N·m, limited: the torque to send
+O_SATURATED = 11  # 1.0 when the torque limit bound u
 O_W_NORM = 12  # ‖Ŵ‖ after the update
-OUT_SIZE = 13
+O_SLEW_LIMITED = 13  # 1.0 when the slew limit bound u
+O_ADAPTED = 14  # 1.0 when the weights were updated in this step
+OUT_SIZE = 15
+
+BASIS_SIZE = 3 * _WIDTH  # scratch: the three normalised factors on their windows
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _factor(  # pragma: no cover - jitted
+    p: np.ndarray, grid: int, m: float, basis: np.ndarray, offset: int
+) -> tuple[int, int]:
+    """Normalised exp(-k (m - c_i)²) on the window around the centre c_j nearest to m,
+    written to basis[offset:offset + count]; returns (first node index, count).
+
+    Relative to the nearest node, whose factor is 1: the neighbours follow by ratios
+    g_(i±1)/g_i = exp(k(±2Δ d_i - Δ²)), each the last times exp(-2kΔ²), so a factor costs
+    two exponentials. Going outward from the nearest node every ratio is at most 1: no
+    overflow, and far outside the grid the edge node alone remains."""
+    first = p[grid]
+    step = p[grid + 1]
+    n = int(p[grid + 2])
+    two_k_step = p[grid + 3]  # 2kΔ
+    k_step2 = p[grid + 4]  # kΔ²
+    q = p[grid + 5]  # exp(-2kΔ²)
+    j = math.floor((m - first) / step + 0.5)  # the nearest centre, clamped to the grid
+    if j < 0:
+        j = 0
+    elif j > n - 1:
+        j = n - 1
+    lo = j - RBF_WINDOW if j > RBF_WINDOW else 0
+    hi = j + RBF_WINDOW if j + RBF_WINDOW < n else n - 1
+    d = m - (first + j * step)
+    at = offset + j - lo
+    basis[at] = 1.0
+    total = 1.0
+    g = 1.0
+    ratio = math.exp(two_k_step * d - k_step2)  # towards higher centres
+    for i in range(1, hi - j + 1):
+        g *= ratio
+        basis[at + i] = g
+        total += g
+        ratio *= q
+    g = 1.0
+    ratio = math.exp(-two_k_step * d - k_step2)  # towards lower centres
+    for i in range(1, j - lo + 1):
+        g *= ratio
+        basis[at - i] = g
+        total += g
+        ratio *= q
+    count = hi - lo + 1
+    inverse = 1.0 / total
+    for i in range(count):
+        basis[offset + i] *= inverse
+    return lo, count
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc"})
+def _sum_of_squares(w: np.ndarray) -> float:  # pragma: no cover - jitted
+    """Σ w_j², summed in whatever order vectorises (the one reassociation allowed here)."""
+    total = 0.0
+    for j in range(w.shape[0]):
+        total += w[j] * w[j]
+    return total
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -97,79 +178,92 @@ def control_step(  # pragma: no cover - jitted; checked against tests' numpy ref
     basis: np.ndarray,
     out: np.ndarray,
 ) -> None:
-    """One controller cycle; the saturated joint torque u (N·m) is left in out[O_U].
+    """One controller cycle; the limited joint torque u (N·m) is left in out[O_U].
 
     Every argument is a preallocated float64 array and nothing is returned, so a call from
     Python creates no Python object at all. ``inputs`` holds time, x1 and x2 (I_* indices);
-    ``basis`` is scratch of n_θ + n_ω floats for the factored Gaussians.
+    ``basis`` is scratch of BASIS_SIZE floats for the three factors of the basis.
     """
     x1 = inputs[I_ANGLE_RAD]
     x2 = inputs[I_VELOCITY_RAD_S]
     evaluate(traj, inputs[I_TIME_S], out)  # out[0:3] = x1d, ẋ1d, ẍ1d
     x1d = out[O_X1D]
     dx1d = out[O_DX1D]
+    period = p[P_PERIOD]
 
     z1 = x1 - x1d  # eq. 21
     x2bar = -p[P_C1] * z1 + dx1d  # eq. 22
+    v_max = p[P_VELOCITY_MAX]
+    x2cmd = v_max if x2bar > v_max else (-v_max if x2bar < -v_max else x2bar)
     if state[S_INITIALISED] == 0.0:
-        state[S_X2D] = x2bar  # eq. 23 initial condition
+        state[S_X2D] = x2cmd  # eq. 23 initial condition
         state[S_INITIALISED] = 1.0
     x2d = state[S_X2D]
-    dx2d = (x2bar - x2d) / p[P_TAU2]  # eq. 23
+    dx2d = p[P_FILTER_ALPHA] * (x2cmd - x2d) / period  # eq. 23 over one held period
+    a_max = p[P_ACCELERATION_MAX]
+    if dx2d > a_max:
+        dx2d = a_max
+    elif dx2d < -a_max:
+        dx2d = -a_max
     z2 = x2 - x2d  # eq. 24
 
-    n_angle = int(p[P_N_ANGLE])
-    n_velocity = int(p[P_N_VELOCITY])
     rbf_on = p[P_RBF_ON] != 0.0
     f_hat = 0.0
-    if rbf_on:  # eq. 28, factored Gaussian basis
-        k_angle = p[P_INV_2B2_ANGLE]
-        for a in range(n_angle):
-            c = p[P_GRID + a]
-            d1 = x1 - c
-            d2 = x1d - c
-            basis[a] = math.exp(-(d1 * d1 + d2 * d2) * k_angle)
-        k_velocity = p[P_INV_2B2_VELOCITY]
-        for v in range(n_velocity):
-            c = p[P_GRID + n_angle + v]
-            d1 = x2 - c
-            d2 = dx1d - c
-            d3 = x2d - c
-            basis[n_angle + v] = math.exp(-(d1 * d1 + d2 * d2 + d3 * d3) * k_velocity)
-        for a in range(n_angle):
-            ba = basis[a]
-            row = a * n_velocity
-            for v in range(n_velocity):
-                f_hat += w[row + v] * ba * basis[n_angle + v]
+    lo_a = lo_v = lo_l = n_a = n_v = n_l = 0
+    n_vel = int(p[P_GRID_VELOCITY + 2])
+    n_acc = int(p[P_GRID_ACCELERATION + 2])
+    if rbf_on:  # eq. 28
+        lo_a, n_a = _factor(p, P_GRID_ANGLE, 0.5 * (x1 + x1d), basis, 0)
+        lo_v, n_v = _factor(p, P_GRID_VELOCITY, (x2 + dx1d + x2d) / 3.0, basis, _WIDTH)
+        lo_l, n_l = _factor(p, P_GRID_ACCELERATION, dx2d, basis, 2 * _WIDTH)
+        for ia in range(n_a):
+            ga = basis[ia]
+            for iv in range(n_v):
+                row = ((lo_a + ia) * n_vel + lo_v + iv) * n_acc + lo_l
+                s = 0.0
+                for il in range(n_l):
+                    s += w[row + il] * basis[2 * _WIDTH + il]
+                f_hat += ga * basis[_WIDTH + iv] * s
 
     # eq. 27 with Ĉ_r = 0 (C_r = 0 in eq. 19)
     u_request = -p[P_C2] * z2 + p[P_M_HAT] * dx2d + p[P_G_HAT] * math.sin(x1) + f_hat
     u_max = p[P_TORQUE_MAX]
-    saturated = False
-    u = u_request
-    if u > u_max:
-        u = u_max
-        saturated = True
-    elif u < -u_max:
-        u = -u_max
-        saturated = True
+    u_sat = u_max if u_request > u_max else (-u_max if u_request < -u_max else u_request)
+    saturated = u_sat != u_request
+    u_prev = state[S_U_PREV]
+    slew = p[P_SLEW_PER_PERIOD]
+    u = u_sat
+    if u > u_prev + slew:
+        u = u_prev + slew
+    elif u < u_prev - slew:
+        u = u_prev - slew
+    slew_limited = u != u_sat
 
-    w_norm_sq = 0.0
-    if rbf_on and not (saturated and p[P_FREEZE_WHEN_SATURATED] != 0.0):
-        k_gain = p[P_PERIOD] * p[P_GAMMA]
-        shrink = 1.0 / (1.0 + k_gain * p[P_SIGMA])
-        for a in range(n_angle):
-            ba = basis[a]
-            row = a * n_velocity
-            for v in range(n_velocity):
-                j = row + v
-                w[j] = (w[j] - k_gain * ba * basis[n_angle + v] * z2) * shrink  # eq. 29
-                w_norm_sq += w[j] * w[j]
-    else:
-        for j in range(n_angle * n_velocity):
-            w_norm_sq += w[j] * w[j]
+    adapted = rbf_on and not ((saturated or slew_limited) and p[P_FREEZE_WHEN_SATURATED] != 0.0)
+    if adapted:  # eq. 29, then the projection
+        k_gain = period * p[P_GAMMA]
+        k_leak = k_gain * p[P_SIGMA]
+        w_max = p[P_WEIGHT_LIMIT]
+        for ia in range(n_a):
+            ga = basis[ia]
+            for iv in range(n_v):
+                gav = ga * basis[_WIDTH + iv]
+                row = ((lo_a + ia) * n_vel + lo_v + iv) * n_acc + lo_l
+                for il in range(n_l):
+                    phi = gav * basis[2 * _WIDTH + il]
+                    j = row + il
+                    wj = w[j] - k_gain * phi * z2
+                    if k_leak != 0.0:
+                        wj /= 1.0 + k_leak * phi
+                    if wj > w_max:
+                        wj = w_max
+                    elif wj < -w_max:
+                        wj = -w_max
+                    w[j] = wj
+    w_norm_sq = _sum_of_squares(w)
 
-    state[S_X2D] = x2d + p[P_FILTER_ALPHA] * (x2bar - x2d)  # eq. 23, exact ZOH step
+    state[S_X2D] = x2d + period * dx2d  # eq. 23: the exact step unless rate-limited
+    state[S_U_PREV] = u
 
     out[O_Z1] = z1
     out[O_X2BAR] = x2bar
@@ -181,41 +275,44 @@ def control_step(  # pragma: no cover - jitted; checked against tests' numpy ref
     out[O_U] = u
     out[O_SATURATED] = 1.0 if saturated else 0.0
     out[O_W_NORM] = math.sqrt(w_norm_sq)
+    out[O_SLEW_LIMITED] = 1.0 if slew_limited else 0.0
+    out[O_ADAPTED] = 1.0 if adapted else 0.0
 
 
 @njit(cache=True, nogil=True)
 def reset_controller(state: np.ndarray, w: np.ndarray) -> None:  # pragma: no cover - jitted
-    """Forget the filter state and the learned weights (in place, from inside the cycle)."""
+    """Forget the filter state, the previous torque and the learned weights (in place, from
+    inside the cycle): the next step starts the filter at x̄2 and the torque from 0."""
     state[:] = 0.0
     w[:] = 0.0
 
 
-def rbf_centres(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """(angle centres in rad, velocity centres in rad/s) of the configured grid."""
-    rbf = cfg.controller.rbf
-    angle = np.radians(np.asarray(rbf.angle_centres_deg.values()))
-    velocity = np.radians(np.asarray(rbf.velocity_centres_dps.values()))
-    return angle, velocity
+def _grid(p: np.ndarray, at: int, values: tuple[float, ...], scale: float, k: float) -> None:
+    step = (values[1] - values[0]) * scale
+    p[at] = values[0] * scale
+    p[at + 1] = step
+    p[at + 2] = len(values)
+    p[at + 3] = 2.0 * k * step
+    p[at + 4] = k * step * step
+    p[at + 5] = math.exp(-2.0 * k * step * step)
 
 
 class ControllerArrays:
     """The preallocated arrays one controller instance works on, built from the config.
 
-    Built once, outside the cycle. A cycle writes ``inputs`` and calls :meth:`step`'s body,
-    ``control_step(p, traj, inputs, state, w, basis, out)``. ``reset()`` clears the filter
-    and the weights.
+    Built once, outside the cycle. A cycle writes ``inputs`` and calls
+    ``control_step(p, traj, inputs, state, w, basis, out)``. ``reset()`` clears the filter,
+    the previous torque and the weights.
     """
 
-    __slots__ = ("basis", "inputs", "n_angle", "n_velocity", "out", "p", "state", "w")
+    __slots__ = ("basis", "inputs", "out", "p", "shape", "state", "w")
 
     def __init__(self, cfg: Config, *, rbf_enabled: bool | None = None) -> None:
         ctl = cfg.controller
+        rbf = ctl.rbf
         _true, nominal = nominal_model(cfg.model)
-        angle, velocity = rbf_centres(cfg)
-        self.n_angle = len(angle)
-        self.n_velocity = len(velocity)
         period_s = cfg.loop.period_s
-        p = np.zeros(P_GRID + self.n_angle + self.n_velocity)
+        p = np.zeros(P_SIZE)
         p[P_C1] = ctl.c1_per_s
         p[P_C2] = ctl.c2_nms_per_rad
         p[P_TAU2] = ctl.tau2_s
@@ -226,25 +323,33 @@ class ControllerArrays:
         p[P_M_HAT] = nominal.inertia_kgm2
         p[P_G_HAT] = nominal.gravity_moment_nm
         p[P_TORQUE_MAX] = cfg.limits.torque_max_nm
-        enabled = ctl.rbf.enabled if rbf_enabled is None else rbf_enabled
+        enabled = rbf.enabled if rbf_enabled is None else rbf_enabled
         p[P_RBF_ON] = 1.0 if enabled else 0.0
         p[P_FREEZE_WHEN_SATURATED] = 1.0 if ctl.freeze_adaptation_when_saturated else 0.0
-        p[P_INV_2B2_ANGLE] = 1.0 / (2.0 * math.radians(ctl.rbf.angle_width_deg) ** 2)
-        p[P_INV_2B2_VELOCITY] = 1.0 / (2.0 * math.radians(ctl.rbf.velocity_width_dps) ** 2)
-        p[P_N_ANGLE] = self.n_angle
-        p[P_N_VELOCITY] = self.n_velocity
-        p[P_GRID : P_GRID + self.n_angle] = angle
-        p[P_GRID + self.n_angle :] = velocity
+        p[P_WEIGHT_LIMIT] = ctl.weight_limit_nm
+        p[P_SLEW_PER_PERIOD] = ctl.torque_slew_nm_per_ms * period_s * 1000.0
+        p[P_VELOCITY_MAX] = math.radians(cfg.limits.velocity_max_dps)
+        p[P_ACCELERATION_MAX] = ctl.virtual_acceleration_max_rad_s2
+        b_angle = math.radians(rbf.angle_width_deg)
+        b_velocity = math.radians(rbf.velocity_width_dps)
+        b_acceleration = rbf.acceleration_width_rad_s2
+        angle = rbf.angle_centres_deg.values()
+        velocity = rbf.velocity_centres_dps.values()
+        acceleration = rbf.acceleration_centres_rad_s2.values()
+        _grid(p, P_GRID_ANGLE, angle, math.pi / 180.0, 1.0 / b_angle**2)
+        _grid(p, P_GRID_VELOCITY, velocity, math.pi / 180.0, 1.5 / b_velocity**2)
+        _grid(p, P_GRID_ACCELERATION, acceleration, 1.0, 0.5 / b_acceleration**2)
         self.p = p
+        self.shape = (len(angle), len(velocity), len(acceleration))
         self.inputs = np.zeros(INPUT_SIZE)
         self.state = np.zeros(STATE_SIZE)
-        self.w = np.zeros(self.n_angle * self.n_velocity)
-        self.basis = np.zeros(self.n_angle + self.n_velocity)
+        self.w = np.zeros(rbf.node_count)  # node (a, v, l) at (a·n_v + v)·n_l + l
+        self.basis = np.zeros(BASIS_SIZE)
         self.out = np.zeros(OUT_SIZE)
 
     @property
     def node_count(self) -> int:
-        return self.n_angle * self.n_velocity
+        return int(self.w.shape[0])
 
     def step(self, traj: np.ndarray, t_s: float, angle_rad: float, velocity_rad_s: float) -> float:
         """Convenience for tests and simulations (it boxes floats: not for the 1 kHz cycle)."""
@@ -255,7 +360,7 @@ class ControllerArrays:
         return float(self.out[O_U])
 
     def reset(self) -> None:
-        """Forget the filter state and the learned weights (in place)."""
+        """Forget the filter state, the previous torque and the learned weights (in place)."""
         self.state[:] = 0.0
         self.w[:] = 0.0
         self.out[:] = 0.0

@@ -67,15 +67,20 @@ def evaluate(traj: np.ndarray, t_s: float, out: np.ndarray) -> None:  # pragma: 
         x = traj[4]
         v = 0.0
         a = 0.0
+        # cos(kφ), sin(kφ) by the angle-addition recurrence from cos φ, sin φ: two
+        # trigonometric calls per step instead of 2K (the error grows like k·ε, 1e-15 here)
+        c1 = math.cos(phase)
+        s1 = math.sin(phase)
+        c = c1
+        s = s1
         for k in range(1, harmonics + 1):
             ak = traj[4 + k]
             bk = traj[4 + harmonics + k]
             kw = k * omega
-            c = math.cos(k * phase)
-            s = math.sin(k * phase)
             x += ak * c + bk * s
             v += kw * (bk * c - ak * s)
             a -= kw * kw * (ak * c + bk * s)
+            c, s = c * c1 - s * s1, s * c1 + c * s1
         out[0] = x
         out[1] = v
         out[2] = a

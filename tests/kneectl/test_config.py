@@ -34,7 +34,7 @@ def test_shipped_config_loads_into_frozen_typed_objects() -> None:
     assert isinstance(cfg, Config)
     assert cfg.model.link_mass_kg == 1.2871
     assert cfg.bus.master_node_id == 0x7F
-    assert cfg.controller.rbf.node_count == 99
+    assert cfg.controller.rbf.node_count == 17 * 11 * 7
     assert cfg.plant.subjects["B"].mass_kg == 87.0
     with pytest.raises(AttributeError):
         cfg.loop.period_s = 0.002  # type: ignore[misc]
@@ -60,8 +60,8 @@ def test_directory_instead_of_file(tmp_path: Path) -> None:
 
 
 def test_yaml_syntax_error_names_the_line() -> None:
-    broken = SHIPPED.replace("  c2_nms_per_rad: 40.0", "  c2_nms_per_rad: [40.0", 1)
-    line = SHIPPED.splitlines().index("  c2_nms_per_rad: 40.0") + 1
+    broken = SHIPPED.replace("  c2_nms_per_rad: 80.0", "  c2_nms_per_rad: [80.0", 1)
+    line = SHIPPED.splitlines().index("  c2_nms_per_rad: 80.0") + 1
     with pytest.raises(ConfigError, match=r"YAML syntax error at line \d+") as info:
         parse_config(broken, "k.yaml")
     reported = int(re.search(r"line (\d+)", str(info.value)).group(1))  # type: ignore[union-attr]

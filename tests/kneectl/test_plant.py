@@ -17,6 +17,7 @@ from kneectl.plant import (
     advance,
     describe_plant,
     plant_vector,
+    required_torque_nm,
 )
 
 
@@ -108,3 +109,17 @@ def test_winter_segment_fractions() -> None:
     # about 0.43 kg·m² and 11.3 N·m of gravity moment for a 75 kg, 1.75 m wearer
     assert 0.35 < leg.inertia_about_knee_kgm2 < 0.5
     assert 10.0 < leg.gravity_moment_nm < 13.0
+
+
+@pytest.mark.parametrize("drive_train", [False, True])
+def test_required_torque_is_the_inverse_of_the_dynamics(cfg: Config, drive_train: bool) -> None:
+    """What `kneectl simulate` records as the true model error rests on this."""
+    pp = plant_vector(cfg, "B", drive_train)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        angle = rng.uniform(math.radians(-20), math.radians(130))  # end stops included
+        velocity = rng.uniform(-4.0, 4.0)
+        accel = rng.uniform(-40.0, 40.0)
+        torque = required_torque_nm(pp, angle, velocity, accel)
+        back = acceleration(pp, angle, velocity, torque)
+        assert back == pytest.approx(accel, rel=1e-12, abs=1e-9)

@@ -49,6 +49,23 @@ def test_gait_is_periodic_in_value_and_two_derivatives(gait_cfg: GaitConfig) -> 
     )
 
 
+def test_gait_is_the_fourier_series_term_by_term(gait_cfg: GaitConfig) -> None:
+    """The jitted evaluation (cos kφ, sin kφ by angle addition) against the series written
+    out with numpy's own cos and sin of kφ, also after an hour of gait."""
+    traj, cycle_s = gait(gait_cfg)
+    shape = tr.gait_shape(gait_cfg)
+    k = np.arange(1, shape.harmonics + 1)
+    omega = 2.0 * math.pi / cycle_s
+    for t in np.concatenate((np.linspace(0.0, cycle_s, 41), 3600.0 + np.linspace(0.0, 1.0, 7))):
+        phase = omega * t
+        c, s = np.cos(k * phase), np.sin(k * phase)
+        x = shape.a[0] + c @ shape.a[1:] + s @ shape.b[1:]
+        v = (k * omega * (s * -shape.a[1:] + c * shape.b[1:])).sum()
+        a = -((k * omega) ** 2 * (c * shape.a[1:] + s * shape.b[1:])).sum()
+        got = tr.sample(traj, np.array([t]))[0]
+        np.testing.assert_allclose(got, [x, v, a], rtol=1e-11, atol=1e-11)
+
+
 def test_gait_derivatives_match_finite_differences(gait_cfg: GaitConfig) -> None:
     """Continuous to the second derivative: the analytic ẋ and ẍ are those of x."""
     traj, cycle_s = gait(gait_cfg)
