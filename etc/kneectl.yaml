@@ -21,7 +21,7 @@ controller:                     # eqs. 22, 23, 27, 29; why each value: docs/cont
   freeze_adaptation_when_saturated: true   # (and while the slew limit acts)
   torque_slew_nm_per_ms: 5.0    # the torque changes at most this much per millisecond
   virtual_acceleration_max_rad_s2: 30.0    # rate limit of the eq. 23 filter
-  rbf:                          # eq. 28: normalised Gaussians, angle × velocity × ẋ2d grid
+  rbf:                          # eq. 28: normalised Gaussians, angle × velocity × ẍ1d grid
     enabled: true
     angle_centres_deg: {start: -10.0, stop: 70.0, count: 17}
     velocity_centres_dps: {start: -250.0, stop: 250.0, count: 11}

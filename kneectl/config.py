@@ -123,7 +123,7 @@ class ModelConfig:
 @dataclasses.dataclass(frozen=True, slots=True)
 class RbfConfig:
     """Layout of the normalised Gaussian RBF network of eq. 28 (docs/controller.md §4):
-    nodes on an angle × velocity × virtual-acceleration grid, each width the Gaussian's b
+    nodes on an angle × velocity × desired-acceleration grid, each width the Gaussian's b
     for each of the inputs that compare with that centre."""
 
     enabled: bool = _f()

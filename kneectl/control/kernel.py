@@ -11,7 +11,7 @@ One call of :func:`control_step` does, in this order (paper section 4.2, docs/co
    ẋ2d is that step over T (the rate the plant must follow over the coming period),
    limited to ±virtual_acceleration_max
 5. z2 = x2 - x2d                                                      (eq. 24)
-6. f̂ = Ŵᵀ φ2(x1, x2, x1d, ẋ1d, x2d), normalised Gaussian basis        (eq. 28)
+6. f̂ = Ŵᵀ φ2(x1, x2, x1d, ẋ1d, x2d; ẍ1d), normalised Gaussian basis  (eq. 28 + ẍ1d)
 7. u = -c2 z2 + M̂ ẋ2d + Ĉ x2d + Ĝ(x1) + f̂, with Ĉ = C_r = 0            (eq. 27)
 8. u saturated at ±u_max and slew-limited to ±Δ per period around the previous u
 9. Ŵ̇ = -Γ(φ2 z2 + θ Ŵ), semi-implicit Euler over one period, each weight then projected
@@ -19,16 +19,16 @@ One call of :func:`control_step` does, in this order (paper section 4.2, docs/co
    Ŵ_i ← clip((Ŵ_i - TΓ φ_i z2)/(1 + TΓθ φ_i), ±W_max). While the torque is limited
    (saturated or slew-limited) the update can be frozen (anti-windup, config).
 
-The basis. The nodes lie on a grid of angle values θ_a, velocity values ω_v and virtual
-acceleration values α_l. Node (a, v, l) is the Gaussian of the five inputs
+The basis. The nodes lie on a grid of angle values θ_a, velocity values ω_v and acceleration
+values α_l. Node (a, v, l) is the Gaussian of the paper's five inputs and of the desired
+acceleration ẍ1d (our addition: docs/controller.md §4 says why)
 
     φ_avl ∝ exp(-[(x1-θ_a)² + (x1d-θ_a)²]/(2b_θ²) - [(x2-ω_v)² + (ẋ1d-ω_v)² + (x2d-ω_v)²]/(2b_ω²)
-                - (ẋ2d - α_l)²/(2b_α²)),
+                - (ẍ1d - α_l)²/(2b_α²)).
 
-ẋ2d being the linear function of the inputs (x̄2(x1, x1d, ẋ1d) - x2d)(1 - e^(-T/τ2))/T.
 The basis is normalised (Σφ = 1), so f̂ interpolates the weights and |f̂| ≤ W_max. Such a
 Gaussian factors exactly, and normalised, the factors that do not depend on the centre
-cancel: φ_avl = A_a(m_θ) V_v(m_ω) C_l(ẋ2d), each a normalised one-dimensional Gaussian of a
+cancel: φ_avl = A_a(m_θ) V_v(m_ω) C_l(ẍ1d), each a normalised one-dimensional Gaussian of a
 mean, m_θ = (x1 + x1d)/2 and m_ω = (x2 + ẋ1d + x2d)/3. Each factor is evaluated on the
 2·RBF_WINDOW + 1 nodes around its nearest centre (the rest weigh less than e⁻⁶ of the
 nearest at the configured widths, docs/controller.md §4), so a step costs 15 exponentials
@@ -73,7 +73,7 @@ P_ACCELERATION_MAX = 15  # rad/s², bound on ẋ2d
 # exp(-k (m - centre)²)
 P_GRID_ANGLE = 16  # rad; m = (x1 + x1d)/2, k = 1/b_θ²
 P_GRID_VELOCITY = 22  # rad/s; m = (x2 + ẋ1d + x2d)/3, k = 3/(2 b_ω²)
-P_GRID_ACCELERATION = 28  # rad/s²; m = ẋ2d, k = 1/(2 b_α²)
+P_GRID_ACCELERATION = 28  # rad/s²; m = ẍ1d, k = 1/(2 b_α²)
 GRID_SLOTS = 6
 P_SIZE = 34
 
@@ -215,7 +215,7 @@ def control_step(  # pragma: no cover - jitted; checked against tests' numpy ref
     if rbf_on:  # eq. 28
         lo_a, n_a = _factor(p, P_GRID_ANGLE, 0.5 * (x1 + x1d), basis, 0)
         lo_v, n_v = _factor(p, P_GRID_VELOCITY, (x2 + dx1d + x2d) / 3.0, basis, _WIDTH)
-        lo_l, n_l = _factor(p, P_GRID_ACCELERATION, dx2d, basis, 2 * _WIDTH)
+        lo_l, n_l = _factor(p, P_GRID_ACCELERATION, out[O_DDX1D], basis, 2 * _WIDTH)
         for ia in range(n_a):
             ga = basis[ia]
             for iv in range(n_v):

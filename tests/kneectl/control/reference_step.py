@@ -4,7 +4,7 @@ kernel is checked against it.
 
 The RBF basis here is the Gaussian of eq. 28 evaluated, for every node of the grid, on the
 five inputs (x1, x2, x1d, ẋ1d, x2d) against the node's five-dimensional centre
-(θ_a, ω_v, θ_a, ω_v, ω_v), times the Gaussian of the virtual acceleration ẋ2d against α_l;
+(θ_a, ω_v, θ_a, ω_v, ω_v), times the Gaussian of the desired acceleration ẍ1d against α_l;
 then restricted to the window (the nodes within ``window`` grid steps of the most active
 node along each of the three directions) and normalised to sum 1. The kernel instead
 multiplies three one-dimensional factors computed by ratios.
@@ -68,17 +68,17 @@ class ReferenceController:
         if len(self.w) == 0:
             self.w = np.zeros(len(self.index))
 
-    def phi(self, inputs5: np.ndarray, dx2d: float) -> np.ndarray:
+    def phi(self, inputs5: np.ndarray, ddx1d: float) -> np.ndarray:
         d = (inputs5[None, :] - self.centres5) / self.widths5[None, :]
         log_phi = -0.5 * np.sum(d * d, axis=1)
-        log_phi -= 0.5 * ((dx2d - self.alpha_centres) / self.b_acceleration) ** 2
+        log_phi -= 0.5 * ((ddx1d - self.alpha_centres) / self.b_acceleration) ** 2
         # the window: in each direction, the node of largest activation and its neighbours
         x1, x2, x1d, dx1d, x2d = inputs5
         th, om, al = self.angle_centres, self.velocity_centres, self.acceleration_centres
         best = (
             int(np.argmin((x1 - th) ** 2 + (x1d - th) ** 2)),
             int(np.argmin((x2 - om) ** 2 + (dx1d - om) ** 2 + (x2d - om) ** 2)),
-            int(np.argmin((dx2d - al) ** 2)),
+            int(np.argmin((ddx1d - al) ** 2)),
         )
         inside = np.all(np.abs(self.index - np.array(best)[None, :]) <= self.window, axis=1)
         result = np.zeros(len(log_phi))
@@ -86,7 +86,9 @@ class ReferenceController:
         normalised: np.ndarray = result / result.sum()
         return normalised
 
-    def step(self, x1: float, x2: float, x1d: float, dx1d: float) -> dict[str, float]:
+    def step(
+        self, x1: float, x2: float, x1d: float, dx1d: float, ddx1d: float
+    ) -> dict[str, float]:
         z1 = x1 - x1d  # eq. 21
         x2bar = -self.c1 * z1 + dx1d  # eq. 22
         command = float(np.clip(x2bar, -self.velocity_max, self.velocity_max))
@@ -101,7 +103,7 @@ class ReferenceController:
         phi = np.zeros(len(self.w))
         f_hat = 0.0
         if self.rbf_on:
-            phi = self.phi(np.array([x1, x2, x1d, dx1d, x2d]), dx2d)
+            phi = self.phi(np.array([x1, x2, x1d, dx1d, x2d]), ddx1d)
             f_hat = float(self.w @ phi)  # eq. 28
         u_req = -self.c2 * z2 + self.m_hat * dx2d + self.g_hat * math.sin(x1) + f_hat  # eq. 27
         u_sat = float(np.clip(u_req, -self.torque_max, self.torque_max))

@@ -74,7 +74,7 @@ def test_kernel_matches_numpy_reference_over_random_states(cfg: Config, rbf_enab
                 x1 = desired[0] + rng.normal(0.0, 0.01)
                 x2 = desired[1] + rng.normal(0.0, 0.05)
             u = ctl.step(traj, t, x1, x2)
-            expected = ref.step(x1, x2, desired[0], desired[1])
+            expected = ref.step(x1, x2, desired[0], desired[1], desired[2])
             assert close(u, expected["u"])
             for name, index in OUTPUTS.items():
                 assert close(float(ctl.out[index]), expected[name]), (name, trial)
@@ -105,8 +105,8 @@ def test_window_leaves_out_a_negligible_share_of_the_basis(cfg: Config) -> None:
         x1 = rng.uniform(0.0, 1.1)
         x2 = rng.uniform(-3.0, 3.0)
         inputs = np.array([x1, x2, x1, x2, x2])
-        dx2d = rng.uniform(-25.0, 25.0)
-        a, b = windowed.phi(inputs, dx2d), full.phi(inputs, dx2d)
+        ddx1d = rng.uniform(-25.0, 25.0)
+        a, b = windowed.phi(inputs, ddx1d), full.phi(inputs, ddx1d)
         worst = max(worst, float(np.abs(a - b).sum()))
     assert worst < 3 * 2 * math.exp(-6.0)  # three directions, both sides
 
@@ -129,8 +129,8 @@ def test_far_outside_the_grid_the_edge_weights_hold_and_nothing_is_nan(cfg: Conf
     ref = reference_for(cfg, ctl)
     traj = tr.new_trajectory(0.3)
     for n, (x1, x2) in enumerate(((50.0, 1e6), (-50.0, -1e6), (1e12, -1e12))):
-        u = ctl.step(traj, n * 1e-3, x1, x2)  # angle, velocity and ẋ2d off every grid
-        expected = ref.step(x1, x2, 0.3, 0.0)
+        u = ctl.step(traj, n * 1e-3, x1, x2)  # angle and velocity off every grid
+        expected = ref.step(x1, x2, 0.3, 0.0, 0.0)
         assert math.isfinite(u) and math.isfinite(ctl.out[K.O_W_NORM])
         a = na - 1 if x1 > 0 else 0
         v = nv - 1 if x2 > 0 else 0
