@@ -135,7 +135,9 @@ class RbfConfig:
     acceleration_width_rad_s2: float = _f(_gt(0))
 
     def _check(self, path: str) -> None:
-        for name in ("angle_centres_deg", "velocity_centres_dps", "acceleration_centres_rad_s2"):
+        # one acceleration centre is allowed: the network is then one of the paper's five
+        # inputs alone (docs/controller.md §4 measures that case)
+        for name in ("angle_centres_deg", "velocity_centres_dps"):
             if getattr(self, name).count < 2:
                 raise ConfigError(
                     f"{path}.{name}.count", "expected at least 2 centres (a grid needs a spacing)"

@@ -16,6 +16,8 @@ unless the row says otherwise:
                 ×2, sensor noise 0.05°
     gains       the learning condition c2 > c1 (J - M̂) and the adaptation gain Γ
     long        subject A, 1 km/h, 100 cycles: does anything drift
+    network     the same over 100 cycles without the acceleration direction (one centre:
+                the paper's five inputs alone), on the shipped and on a finer grid
     limit       a gait the daemon refuses, forced: subject B at 2 km/h
 """
 
@@ -29,7 +31,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from kneectl.config import Config, load_config, replace  # noqa: E402
+from kneectl.config import Config, Grid, load_config, replace  # noqa: E402
+from kneectl.control.metrics import high_pass, rms  # noqa: E402
 from kneectl.simulate import (  # noqa: E402
     InadmissibleGaitError,
     PlantOptions,
@@ -37,7 +40,7 @@ from kneectl.simulate import (  # noqa: E402
     run_simulation,
 )
 
-SECTIONS = ("learning", "tracking", "ablation", "robustness", "gains", "long", "limit")
+SECTIONS = ("learning", "tracking", "ablation", "robustness", "gains", "long", "network", "limit")
 
 
 def fmt(value: Any, digits: int = 3) -> str:
@@ -233,6 +236,41 @@ def long_run(cfg: Config) -> None:
           f"cycles 96-100 {w_change_percent(s['per_cycle_w_norm']):.3f} % per cycle.\n")
 
 
+def network(cfg: Config) -> None:
+    print("### Without the acceleration direction: subject A, 1 km/h, 100 cycles\n")
+    print("| network | nodes | max \\|e\\| cycle 20 / 100 (°) | RMS(f̂ - f)/RMS(f) cycle 20 / 100 "
+          "| HF torque in cycle 2 / 20 / 100 (N·m RMS) | ‖Ŵ‖ cycle 20 / 100 |")
+    print("|---|---|---|---|---|---|")
+    rbf = cfg.controller.rbf
+    one = Grid(start=0.0, stop=0.0, count=1)
+    fine = replace(rbf, angle_centres_deg=Grid(start=-10.0, stop=70.0, count=33),
+                   velocity_centres_dps=Grid(start=-250.0, stop=250.0, count=21),
+                   angle_width_deg=2.5, velocity_width_dps=25.0)
+    variants = (
+        ("shipped: angle × velocity × ẍ1d", rbf),
+        ("angle × velocity (five inputs)", replace(rbf, acceleration_centres_rad_s2=one)),
+        ("finer angle × velocity (2.5°, 25 °/s)", replace(fine, acceleration_centres_rad_s2=one)),
+    )
+    for name, layout in variants:
+        c = with_controller(cfg, rbf=layout)
+        result = run_simulation(c, cycles=100, speed_kph=1.0, subject="A")
+        cycle = result.cycle_index()
+        hf = high_pass(result.column("torque_nm"), result.period_s)
+        f_hat, f_true = result.column("f_hat_nm"), result.column("f_true_nm")
+
+        def residual(k: int, f_hat: Any = f_hat, f_true: Any = f_true, cycle: Any = cycle) -> float:
+            m = cycle == k - 1
+            return rms(f_hat[m] - f_true[m]) / rms(f_true[m])
+
+        s = result.summary()
+        e, w = s["per_cycle_max_abs_error_deg"], s["per_cycle_w_norm"]
+        print(f"| {name} | {layout.node_count} | {e[19]:.3f} / {e[99]:.3f} | "
+              f"{residual(20):.3f} / {residual(100):.3f} | "
+              f"{rms(hf[cycle == 1]):.3f} / {rms(hf[cycle == 19]):.3f} / "
+              f"{rms(hf[cycle == 99]):.3f} | {w[19]:.1f} / {w[99]:.1f} |")
+    print()
+
+
 def limit(cfg: Config) -> None:
     print("### At the limit: subject B at 2 km/h, forced (the daemon refuses it), 10 cycles\n")
     print("| run | max \\|e\\| per cycle (°) | HF torque after cycle 1 (N·m) | "
@@ -259,7 +297,8 @@ def main() -> int:
     cfg = load_config(args.config)
     chosen = args.sections or SECTIONS
     table = {"learning": learning, "tracking": tracking, "ablation": ablation,
-             "robustness": robustness, "gains": gains, "long": long_run, "limit": limit}
+             "robustness": robustness, "gains": gains, "long": long_run, "network": network,
+             "limit": limit}
     for name in SECTIONS:
         if name in chosen:
             table[name](cfg)

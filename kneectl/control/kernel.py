@@ -288,7 +288,7 @@ def reset_controller(state: np.ndarray, w: np.ndarray) -> None:  # pragma: no co
 
 
 def _grid(p: np.ndarray, at: int, values: tuple[float, ...], scale: float, k: float) -> None:
-    step = (values[1] - values[0]) * scale
+    step = (values[1] - values[0]) * scale if len(values) > 1 else 1.0  # one centre: any
     p[at] = values[0] * scale
     p[at + 1] = step
     p[at + 2] = len(values)

@@ -28,8 +28,8 @@ def test_shipped_values() -> None:
     ("edits", "message"),
     [
         (
-            {"controller.rbf.acceleration_centres_rad_s2": {"start": 0.0, "stop": 0.0, "count": 1}},
-            r"controller\.rbf\.acceleration_centres_rad_s2\.count: expected at least 2 centres",
+            {"controller.rbf.velocity_centres_dps": {"start": 0.0, "stop": 0.0, "count": 1}},
+            r"controller\.rbf\.velocity_centres_dps\.count: expected at least 2 centres",
         ),
         ({"controller.torque_slew_nm_per_ms": 0.0}, r"slew_nm_per_ms: expected a number > 0"),
         ({"controller.weight_limit_nm": -1.0}, r"weight_limit_nm: expected a number > 0"),

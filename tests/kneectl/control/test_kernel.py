@@ -303,3 +303,32 @@ def test_reset_clears_weights_filter_and_previous_torque(cfg: Config) -> None:
     ctl.state[:] = (0.3, 1.0, 25.0)
     K.reset_controller(ctl.state, ctl.w)  # the cycle's own reset
     assert not ctl.w.any() and not ctl.state.any()
+
+
+def test_one_acceleration_centre_is_the_papers_five_inputs_alone(cfg: Config) -> None:
+    """With a single acceleration node the basis no longer depends on ẍ1d."""
+    rbf = replace(
+        cfg.controller.rbf,
+        acceleration_centres_rad_s2=replace(
+            cfg.controller.rbf.acceleration_centres_rad_s2, start=0.0, stop=0.0, count=1
+        ),
+    )
+    flat = replace(cfg, controller=replace(cfg.controller, rbf=rbf))
+    rng = np.random.default_rng(5)
+    ctl = K.ControllerArrays(flat)
+    assert ctl.shape == (17, 11, 1)
+    ctl.w[:] = rng.normal(0.0, 10.0, ctl.node_count)
+    ref = reference_for(flat, ctl)
+    traj = gait(flat)
+    desired = np.zeros(3)
+    for n in range(200):
+        t = 0.013 * n
+        tr.evaluate(traj, t, desired)
+        x1, x2 = desired[0] + rng.normal(0.0, 0.01), desired[1] + rng.normal(0.0, 0.05)
+        ctl.step(traj, t, x1, x2)
+        expected = ref.step(x1, x2, desired[0], desired[1], desired[2])
+        assert close(float(ctl.out[K.O_F_HAT]), expected["f_hat"])
+        assert close(float(ctl.out[K.O_U]), expected["u"])
+        # and the same state with any other desired acceleration gives the same basis
+        inputs = np.array([x1, x2, x1, x2, x2])
+        np.testing.assert_allclose(ref.phi(inputs, 0.0), ref.phi(inputs, 25.0), atol=1e-12)
