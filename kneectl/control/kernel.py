@@ -17,7 +17,8 @@ One call of :func:`control_step` does, in this order (paper section 4.2, docs/co
 9. Ŵ̇ = -Γ(φ2 z2 + θ Ŵ), semi-implicit Euler over one period, each weight then projected
    onto [-W_max, W_max]                                                (eq. 29)
    Ŵ_i ← clip((Ŵ_i - TΓ φ_i z2)/(1 + TΓθ φ_i), ±W_max). While the torque is limited
-   (saturated or slew-limited) the update can be frozen (anti-windup, config).
+   (saturated or slew-limited) the update can be frozen (anti-windup, config). ‖Ŵ‖² is kept
+   in the state and changed by what the update changed (a NaN weight makes it NaN).
 
 The basis. The nodes lie on a grid of angle values θ_a, velocity values ω_v and acceleration
 values α_l. Node (a, v, l) is the Gaussian of the paper's five inputs and of the desired
@@ -87,7 +88,8 @@ INPUT_SIZE = 3
 S_X2D = 0  # filter state x2d, rad/s
 S_INITIALISED = 1  # 0.0 until the first step has set x2d(0) = x̄2(0)
 S_U_PREV = 2  # N·m, the torque of the previous step (the slew limit's reference)
-STATE_SIZE = 3
+S_W_NORM_SQ = 3  # ‖Ŵ‖², kept with the weights: each update adds what it changed
+STATE_SIZE = 4
 
 # --- output vector out ----------------------------------------------------------------------
 O_X1D = 0  # rad
@@ -157,15 +159,6 @@ def _factor(  # pragma: no cover - jitted
     for i in range(count):
         basis[offset + i] *= inverse
     return lo, count
-
-
-@njit(cache=True, nogil=True, fastmath={"reassoc"})
-def _sum_of_squares(w: np.ndarray) -> float:  # pragma: no cover - jitted
-    """Σ w_j², summed in whatever order vectorises (the one reassociation allowed here)."""
-    total = 0.0
-    for j in range(w.shape[0]):
-        total += w[j] * w[j]
-    return total
 
 
 @njit(cache=True, nogil=True, fastmath=False)
@@ -244,6 +237,7 @@ def control_step(  # pragma: no cover - jitted; checked against tests' numpy ref
         k_gain = period * p[P_GAMMA]
         k_leak = k_gain * p[P_SIGMA]
         w_max = p[P_WEIGHT_LIMIT]
+        change = 0.0  # of ‖Ŵ‖²: Σ (new - old)(new + old) over the weights updated
         for ia in range(n_a):
             ga = basis[ia]
             for iv in range(n_v):
@@ -259,8 +253,12 @@ def control_step(  # pragma: no cover - jitted; checked against tests' numpy ref
                         wj = w_max
                     elif wj < -w_max:
                         wj = -w_max
+                    change += (wj - w[j]) * (wj + w[j])
                     w[j] = wj
-    w_norm_sq = _sum_of_squares(w)
+        state[S_W_NORM_SQ] += change
+    w_norm_sq = state[S_W_NORM_SQ]
+    if w_norm_sq < 0.0:  # rounding, with every weight near 0; a NaN stays NaN
+        w_norm_sq = 0.0
 
     state[S_X2D] = x2d + period * dx2d  # eq. 23: the exact step unless rate-limited
     state[S_U_PREV] = u
@@ -364,6 +362,13 @@ class ControllerArrays:
         self.state[:] = 0.0
         self.w[:] = 0.0
         self.out[:] = 0.0
+
+    def set_weights(self, values: np.ndarray | float) -> None:
+        """Write the weights (tests, tools) and the ‖Ŵ‖² the step keeps with them: the step
+        adds only what it changes, so a write to ``w`` that bypasses this leaves O_W_NORM
+        wrong (never the torque). The cycle itself only ever resets them."""
+        self.w[:] = values
+        self.state[S_W_NORM_SQ] = float(np.dot(self.w, self.w))
 
     def restart_filter(self) -> None:
         """Re-initialise the filter at the next step (x2d = x̄2), keeping the weights."""

@@ -62,7 +62,7 @@ def test_kernel_matches_numpy_reference_over_random_states(cfg: Config, rbf_enab
         ctl = K.ControllerArrays(cfg, rbf_enabled=rbf_enabled)
         # inside the projection's box, where the weights always are (they start at 0)
         weights = rng.normal(0.0, 5.0 if trial % 3 else 40.0, ctl.node_count)
-        ctl.w[:] = np.clip(weights, -cfg.controller.weight_limit_nm, cfg.controller.weight_limit_nm)
+        ctl.set_weights(np.clip(weights, -cfg.controller.weight_limit_nm, cfg.controller.weight_limit_nm))
         ref = reference_for(cfg, ctl)
         t = rng.uniform(0.0, 2.8)
         for _ in range(6):  # a short sequence: filter, previous torque and weights evolve
@@ -113,7 +113,7 @@ def test_window_leaves_out_a_negligible_share_of_the_basis(cfg: Config) -> None:
 
 def test_basis_is_normalised_so_equal_weights_give_that_torque(cfg: Config) -> None:
     ctl = K.ControllerArrays(cfg)
-    ctl.w[:] = 7.5
+    ctl.set_weights(7.5)
     traj = gait(cfg)
     for t, x1, x2 in ((0.0, 0.1, 0.5), (1.0, 0.9, -2.0), (2.0, 3.0, 40.0), (0.5, -2.0, -40.0)):
         ctl.step(traj, t, x1, x2)
@@ -125,7 +125,7 @@ def test_far_outside_the_grid_the_edge_weights_hold_and_nothing_is_nan(cfg: Conf
     na, nv, nl = ctl.shape
     # a weight that depends on the angle and velocity node only: f̂ is then the weight of the
     # corner node the state is nearest to, whatever the acceleration factor does
-    ctl.w[:] = np.repeat(np.arange(na * nv, dtype=float) / (na * nv), nl)
+    ctl.set_weights(np.repeat(np.arange(na * nv, dtype=float) / (na * nv), nl))
     ref = reference_for(cfg, ctl)
     traj = tr.new_trajectory(0.3)
     for n, (x1, x2) in enumerate(((50.0, 1e6), (-50.0, -1e6), (1e12, -1e12))):
@@ -140,7 +140,7 @@ def test_far_outside_the_grid_the_edge_weights_hold_and_nothing_is_nan(cfg: Conf
 
 def test_saturation_limits_torque_and_freezes_adaptation(cfg: Config) -> None:
     ctl = K.ControllerArrays(cfg)
-    ctl.w[:] = 40.0
+    ctl.set_weights(40.0)
     ctl.state[K.S_U_PREV] = cfg.limits.torque_max_nm  # already at the limit: no slew
     traj = tr.new_trajectory(0.0)
     u = ctl.step(traj, 0.0, -0.3, 0.0)
@@ -256,7 +256,7 @@ def test_sigma_modification_leaks_the_active_weights_toward_zero(cfg: Config) ->
     per step, none changes sign, and the nodes the state does not reach keep theirs."""
     sigma_cfg = replace(cfg, controller=replace(cfg.controller, sigma_modification=5e-3))
     ctl = K.ControllerArrays(sigma_cfg)
-    ctl.w[:] = np.linspace(-3.0, 3.0, ctl.node_count)
+    ctl.set_weights(np.linspace(-3.0, 3.0, ctl.node_count))
     w0 = ctl.w.copy()
     ref = reference_for(sigma_cfg, ctl)
     traj = tr.new_trajectory(0.0)
@@ -295,14 +295,16 @@ def test_exact_model_without_rbf_is_eq26(cfg: Config) -> None:
 
 def test_reset_clears_weights_filter_and_previous_torque(cfg: Config) -> None:
     ctl = K.ControllerArrays(cfg)
-    ctl.w[:] = 1.0
-    ctl.state[:] = (0.3, 1.0, 25.0)
+    ctl.set_weights(1.0)
+    ctl.state[: K.S_W_NORM_SQ] = (0.3, 1.0, 25.0)
     ctl.reset()
     assert not ctl.w.any() and not ctl.state.any()
-    ctl.w[:] = 1.0
-    ctl.state[:] = (0.3, 1.0, 25.0)
+    ctl.set_weights(1.0)
+    ctl.state[: K.S_W_NORM_SQ] = (0.3, 1.0, 25.0)
     K.reset_controller(ctl.state, ctl.w)  # the cycle's own reset
     assert not ctl.w.any() and not ctl.state.any()
+    ctl.step(tr.new_trajectory(0.1), 0.0, 0.1, 0.0)
+    assert ctl.out[K.O_W_NORM] == 0.0
 
 
 def test_one_acceleration_centre_is_the_papers_five_inputs_alone(cfg: Config) -> None:
@@ -317,7 +319,7 @@ def test_one_acceleration_centre_is_the_papers_five_inputs_alone(cfg: Config) ->
     rng = np.random.default_rng(5)
     ctl = K.ControllerArrays(flat)
     assert ctl.shape == (17, 11, 1)
-    ctl.w[:] = rng.normal(0.0, 10.0, ctl.node_count)
+    ctl.set_weights(rng.normal(0.0, 10.0, ctl.node_count))
     ref = reference_for(flat, ctl)
     traj = gait(flat)
     desired = np.zeros(3)
@@ -332,3 +334,33 @@ def test_one_acceleration_centre_is_the_papers_five_inputs_alone(cfg: Config) ->
         # and the same state with any other desired acceleration gives the same basis
         inputs = np.array([x1, x2, x1, x2, x2])
         np.testing.assert_allclose(ref.phi(inputs, 0.0), ref.phi(inputs, 25.0), atol=1e-12)
+
+
+def test_weight_norm_kept_with_the_weights_stays_exact(cfg: Config) -> None:
+    """‖Ŵ‖ is kept incrementally; after 20 000 adapting steps it is still the norm."""
+    ctl = K.ControllerArrays(cfg)
+    traj = gait(cfg)
+    desired = np.zeros(3)
+    rng = np.random.default_rng(11)
+    for n in range(20_000):
+        t = n * 1e-3
+        tr.evaluate(traj, t, desired)
+        ctl.step(traj, t, desired[0] + rng.normal(0.0, 0.003), desired[1] + rng.normal(0.0, 0.03))
+    assert ctl.out[K.O_W_NORM] > 1.0
+    assert ctl.out[K.O_W_NORM] == pytest.approx(np.linalg.norm(ctl.w), rel=1e-9)
+
+
+def test_a_nan_reading_reaches_the_torque_and_never_the_weights(cfg: Config) -> None:
+    """A NaN input makes u NaN (the daemon's non-finite check: BRIEF §4); a NaN torque counts
+    as limited, so the weights are not updated with it and stay finite."""
+    ctl = K.ControllerArrays(cfg)
+    traj = gait(cfg)
+    desired = np.zeros(3)
+    for n in range(50):
+        tr.evaluate(traj, n * 1e-3, desired)
+        ctl.step(traj, n * 1e-3, desired[0], desired[1] + 0.01)
+    before = ctl.w.copy()
+    ctl.step(traj, 0.05, math.nan, 0.0)
+    assert math.isnan(ctl.out[K.O_U]) and ctl.out[K.O_ADAPTED] == 0.0
+    np.testing.assert_array_equal(ctl.w, before)
+    assert math.isfinite(ctl.out[K.O_W_NORM])
