@@ -182,6 +182,11 @@ class SimulationResult:
             ),
             "max_abs_torque_nm": float(np.max(np.abs(torque))),
             "max_abs_torque_nm_after_first_cycle": after_first(np.abs(torque), np.max),
+            # the largest change of the torque from one period to the next (the slew limit's
+            # measure), over the periods after the first cycle
+            "max_torque_step_nm_after_first_cycle": (
+                float(np.max(np.abs(np.diff(torque))[after[1:]])) if after.any() else None
+            ),
             "torque_limit_nm": self.torque_limit_nm,
             "saturated_samples": int(np.sum(saturated)),
             "saturated_samples_after_first_cycle": int(np.sum(saturated[after])),

@@ -92,14 +92,15 @@ def learning(cfg: Config) -> None:
 def tracking(cfg: Config) -> None:
     print("### Tracking: every subject and speed, 10 cycles, delay 1 and 2 periods\n")
     print("| subject | km/h | delay 1: max \\|e\\| after cycle 3 (°) / HF (N·m) | "
-          "delay 2: max \\|e\\| after cycle 3 (°) / HF (N·m) | max \\|u\\| after cycle 1 (N·m) |")
-    print("|---|---|---|---|---|")
+          "delay 2: max \\|e\\| after cycle 3 (°) / HF (N·m) | max \\|u\\| after cycle 1 (N·m) "
+          "| largest torque step (N·m per ms) |")
+    print("|---|---|---|---|---|---|")
     worst_e = worst_hf = 0.0
     refusals = []
     for subject in ("none", "A", "B", "C"):
         for speed in (0.5, 1.0, 1.5, 2.0):
             cells = []
-            torque = 0.0
+            torque = step = 0.0
             refused = None
             for delay in (1, 2):
                 try:
@@ -113,24 +114,27 @@ def tracking(cfg: Config) -> None:
                 worst_e, worst_hf = max(worst_e, e), max(worst_hf, hf)
                 cells.append(f"{e:.3f} / {hf:.3f}")
                 torque = max(torque, s["max_abs_torque_nm_after_first_cycle"])
+                step = max(step, s["max_torque_step_nm_after_first_cycle"])
             if refused is not None:
                 word = f"refused ({refused.limited_by})"
-                print(f"| {subject} | {speed:g} | {word} | {word} | |")
+                print(f"| {subject} | {speed:g} | {word} | {word} | | |")
                 refusals.append(refused.reason)
             else:
-                print(f"| {subject} | {speed:g} | {cells[0]} | {cells[1]} | {torque:.1f} |")
+                print(f"| {subject} | {speed:g} | {cells[0]} | {cells[1]} | {torque:.1f} | "
+                      f"{step:.2f} |")
     print(f"\nWorst admissible: max |e| after cycle 3 {worst_e:.3f}° (goal ≤ 0.5°), "
           f"torque above 8 Hz {worst_hf:.3f} N·m RMS (goal ≤ 1 N·m). The refusals:\n")
     for reason in dict.fromkeys(refusals):
         print(f"- {reason}")
     print("\nAt each subject's highest admissible speed (what the refusal names):\n")
     print("| subject | km/h | delay 1: max \\|e\\| after cycle 3 (°) / HF (N·m) | "
-          "delay 2 | max \\|u\\| after cycle 1 (N·m) | predicted peak torque (N·m) |")
-    print("|---|---|---|---|---|---|")
+          "delay 2 | max \\|u\\| after cycle 1 (N·m) | predicted peak torque (N·m) | "
+          "largest torque step (N·m per ms) |")
+    print("|---|---|---|---|---|---|---|")
     for subject in ("none", "A", "B", "C"):
         speed = highest = 0.0
         cells = []
-        torque = 0.0
+        torque = step = 0.0
         for delay in (1, 2):
             probe = run_simulation(cfg, cycles=1, speed_kph=1.0, subject=subject)
             highest = probe.admission.highest_admissible_speed_kph
@@ -140,9 +144,10 @@ def tracking(cfg: Config) -> None:
             cells.append(f"{after(s['per_cycle_max_abs_error_deg'], 3):.3f} / "
                          f"{s['torque_hf_rms_nm_after_first_cycle']:.3f}")
             torque = max(torque, s["max_abs_torque_nm_after_first_cycle"])
+            step = max(step, s["max_torque_step_nm_after_first_cycle"])
             predicted = s["feasibility"]["predicted_peak_torque_nm"]
         print(f"| {subject} | {speed:g} | {cells[0]} | {cells[1]} | {torque:.1f} | "
-              f"{predicted:.1f} |")
+              f"{predicted:.1f} | {step:.2f} |")
     print()
 
 
@@ -206,16 +211,18 @@ def robustness(cfg: Config) -> None:
 def gains(cfg: Config) -> None:
     print("### The gains: subject A, 1 km/h, 20 cycles, default plant\n")
     print("c1 = 20 s⁻¹, J − M̂ = 2.12 kg·m² here: the learning condition is c2 > 42.5 N·m·s/rad.\n")
-    print("| c2 (N·m·s/rad) | Γ | max \\|e\\| cycle 2 (°) | cycle 20 (°) | ratio | "
+    print("| c2 (N·m·s/rad) | Γ | τ2 (ms) | max \\|e\\| cycle 2 (°) | cycle 20 (°) | ratio | "
           "RMS(f̂ - f)/RMS(f) | ‖Ŵ‖ change, cycles 16-20 | HF torque, cycles 2-20 (N·m) |")
-    print("|---|---|---|---|---|---|---|---|")
-    runs = [(c2, 8000.0) for c2 in (30.0, 40.0, 60.0, 80.0, 120.0)]
-    runs += [(80.0, g) for g in (2000.0, 4000.0, 16000.0)]
-    for c2, gamma in runs:
-        c = with_controller(cfg, c2_nms_per_rad=c2, adaptation_gain=gamma)
+    print("|---|---|---|---|---|---|---|---|---|")
+    runs = [(c2, 8000.0, 0.003) for c2 in (30.0, 40.0, 60.0, 80.0, 120.0)]
+    runs += [(80.0, g, 0.003) for g in (2000.0, 4000.0, 16000.0)]
+    runs += [(80.0, 8000.0, tau2) for tau2 in (0.002, 0.005)]
+    for c2, gamma, tau2 in runs:
+        c = with_controller(cfg, c2_nms_per_rad=c2, adaptation_gain=gamma, tau2_s=tau2)
         s = run_simulation(c, cycles=20, speed_kph=1.0, subject="A").summary()
         m = s["per_cycle_max_abs_error_deg"]
-        print(f"| {c2:g} | {gamma:g} | {m[1]:.3f} | {m[19]:.3f} | {m[19] / m[1]:.2f} | "
+        print(f"| {c2:g} | {gamma:g} | {tau2 * 1000:g} | {m[1]:.3f} | {m[19]:.3f} | "
+              f"{m[19] / m[1]:.2f} | "
               f"{s['f_residual_rms_ratio_last_cycle']:.3f} | "
               f"{w_change_percent(s['per_cycle_w_norm']):.2f} % | "
               f"{s['torque_hf_rms_nm_after_first_cycle']:.3f} |")

@@ -132,8 +132,8 @@ def test_recorded_model_error_is_what_eq26_needs(cfg: Config) -> None:
     k = np.arange(3000, 5000)
     lhs = j * (z2[k + 1] - z2[k]) / period
     rhs = -cfg.controller.c2_nms_per_rad * z2[k] + f_hat[k] - f_true[k]
-    # z2 moves by (x2 - x2d) over the period; the torque is exact, the states are sampled
-    assert np.sqrt(np.mean((lhs - rhs) ** 2)) < 0.05 * np.sqrt(np.mean(f_true[k] ** 2))
+    # one period's finite difference against the sampled right-hand side: 0.13 % here
+    assert np.sqrt(np.mean((lhs - rhs) ** 2)) < 0.01 * np.sqrt(np.mean(f_true[k] ** 2))
 
 
 def test_inadmissible_speed_is_refused_unless_forced(cfg: Config) -> None:
