@@ -461,7 +461,7 @@ class Config:
         """The network learns only if the error it learns from, z2, is a strictly positive
         real filtering of its own error: c2 > c1 (J - M̂), J the inertia the axis moves
         (docs/controller.md §3). Checked for the configured wearer."""
-        from kneectl.control.feasibility import axis_model  # the model needs this module
+        from kneectl.control.axis import axis_model  # it imports this module
 
         inertia_kgm2 = axis_model(self, self.wearer).inertia_kgm2
         nominal_kgm2 = self.model.nominal_inertia_fraction * (

@@ -303,7 +303,11 @@ def run_simulation(
     )
 
 
-@njit(cache=True, nogil=True)
+# Not cached: numba's cache of a function does not notice a change in the functions it calls
+# (control_step, advance) in other modules, and a simulation of a kernel edit would run the
+# old kernel. Compiling it costs about a second, once a process (the kernel and the plant
+# come from their own caches).
+@njit(cache=False, nogil=True)
 def _closed_loop(  # pragma: no cover - jitted; its results are the tests' subject
     p: np.ndarray,
     traj: np.ndarray,

@@ -32,10 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kneectl.anthropometry import leg_segments
 from kneectl.config import Config, WearerConfig
 from kneectl.control import trajectory as tr
-from kneectl.control.model import gravity_moment_nm, inertia_about_knee_kgm2
+from kneectl.control.axis import AxisModel, axis_model
 
 __all__ = [
     "Admission",
@@ -53,33 +52,6 @@ SPEED_STEP_KPH = 0.01  # resolution of the highest admissible speed
 TORQUE = "torque"
 VELOCITY = "velocity"
 MAX_SPEED = "max_speed"
-
-
-@dataclass(frozen=True, slots=True)
-class AxisModel:
-    """What the axis moves: J θ̈ + G sin θ, and who that is (for the reply)."""
-
-    inertia_kgm2: float
-    gravity_moment_nm: float
-    who: str
-
-
-def axis_model(
-    cfg: Config, wearer: WearerConfig | None, *, reflected_rotor: bool = True
-) -> AxisModel:
-    """Link (``model``) + the wearer's shank and foot (if worn) + the reflected rotor."""
-    m = cfg.model
-    inertia = inertia_about_knee_kgm2(m.link_mass_kg, m.link_inertia_kgm2, m.link_com_distance_m)
-    gravity = gravity_moment_nm(m.link_mass_kg, m.link_com_distance_m, m.gravity_mps2)
-    who = "the exoskeleton alone"
-    if wearer is not None and wearer.worn:
-        leg = leg_segments(wearer.height_m, wearer.mass_kg, m.gravity_mps2)
-        inertia += leg.inertia_about_knee_kgm2
-        gravity += leg.gravity_moment_nm
-        who = f"a wearer of {wearer.height_m * 100:.0f} cm, {wearer.mass_kg:g} kg"
-    if reflected_rotor:
-        inertia += cfg.drive.motor_rotor_inertia_kgm2 * cfg.drive.gear_ratio**2
-    return AxisModel(inertia, gravity, who)
 
 
 @dataclass(frozen=True, slots=True)

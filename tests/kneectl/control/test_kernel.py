@@ -62,7 +62,8 @@ def test_kernel_matches_numpy_reference_over_random_states(cfg: Config, rbf_enab
         ctl = K.ControllerArrays(cfg, rbf_enabled=rbf_enabled)
         # inside the projection's box, where the weights always are (they start at 0)
         weights = rng.normal(0.0, 5.0 if trial % 3 else 40.0, ctl.node_count)
-        ctl.set_weights(np.clip(weights, -cfg.controller.weight_limit_nm, cfg.controller.weight_limit_nm))
+        limit = cfg.controller.weight_limit_nm
+        ctl.set_weights(np.clip(weights, -limit, limit))
         ref = reference_for(cfg, ctl)
         t = rng.uniform(0.0, 2.8)
         for _ in range(6):  # a short sequence: filter, previous torque and weights evolve
