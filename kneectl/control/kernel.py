@@ -75,7 +75,6 @@ P_ACCELERATION_MAX = 15  # rad/s², bound on ẋ2d
 P_GRID_ANGLE = 16  # rad; m = (x1 + x1d)/2, k = 1/b_θ²
 P_GRID_VELOCITY = 22  # rad/s; m = (x2 + ẋ1d + x2d)/3, k = 3/(2 b_ω²)
 P_GRID_ACCELERATION = 28  # rad/s²; m = ẍ1d, k = 1/(2 b_α²)
-GRID_SLOTS = 6
 P_SIZE = 34
 
 # --- input vector (written by the caller each cycle) ----------------------------------------
