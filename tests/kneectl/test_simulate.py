@@ -236,6 +236,7 @@ def test_cli_out_writes_every_sample_and_the_figures(tmp_path: Path) -> None:
         (("--subject", "Z"), "invalid choice"),
         (("--delay-cycles", "-1"), "expected 0 or more"),
         (("--sensor-noise-deg", "x"), "expected a number"),
+        (("--sensor-noise-deg", "inf"), "expected a finite number, 0 or more"),
     ],
 )
 def test_cli_bad_arguments_exit_2(args: tuple[str, ...], needle: str) -> None:
