@@ -14,8 +14,8 @@ model:                          # what the controller knows of the link (paper 5
 controller:                     # eqs. 22, 23, 27, 29; why each value: docs/controller.md §5
   c1_per_s: 20.0                # c2 > c1 (J - M̂), or the network cannot learn (checked)
   c2_nms_per_rad: 80.0
-  tau2_s: 0.003
-  adaptation_gain: 8000.0       # Γ (the paper's 0.01 does not adapt in SI units: see docs)
+  tau2_s: 0.002
+  adaptation_gain: 24000.0      # Γ (the paper's 0.01 does not adapt in SI units: see docs)
   sigma_modification: 0.0       # θ: no leakage; the projection below bounds Ŵ instead
   weight_limit_nm: 60.0         # projection of every weight onto [-60, 60]: |f̂| ≤ 60 N·m
   freeze_adaptation_when_saturated: true   # (and while the slew limit acts)

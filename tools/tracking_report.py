@@ -31,8 +31,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from kneectl.config import Config, Grid, load_config, replace  # noqa: E402
+from kneectl.config import Config, Grid, WearerConfig, load_config, replace  # noqa: E402
+from kneectl.control.axis import axis_model  # noqa: E402
 from kneectl.control.metrics import high_pass, rms  # noqa: E402
+from kneectl.control.model import nominal_model  # noqa: E402
 from kneectl.simulate import (  # noqa: E402
     InadmissibleGaitError,
     PlantOptions,
@@ -153,7 +155,8 @@ def tracking(cfg: Config) -> None:
 
 def ablation(cfg: Config) -> None:
     print("### The adaptation matters: 10 cycles at 1 km/h, RMS e after cycle 1\n")
-    print("| plant | subject | RBF, Γ = 8000 (°) | no RBF, same gains (°) | ratio |")
+    print(f"| plant | subject | RBF, Γ = {cfg.controller.adaptation_gain:g} (°) | "
+          "no RBF, same gains (°) | ratio |")
     print("|---|---|---|---|---|")
     for plant_name, plant in (("default", PlantOptions()), ("ideal", PlantOptions.ideal())):
         for subject in ("none", "A", "B"):
@@ -202,21 +205,36 @@ def robustness(cfg: Config) -> None:
               f"{s['rms_error_deg_after_first_cycle']:.3f} | "
               f"{s['torque_hf_rms_nm_after_first_cycle']:.3f} | "
               f"{s['f_residual_rms_ratio_last_cycle']:.3f} | {limited} |")
+    noisy = PlantOptions(sensor_noise_deg=0.05)
     off = run_simulation(cfg, cycles=10, speed_kph=1.0, subject="A", rbf_enabled=False,
-                         plant=PlantOptions(sensor_noise_deg=0.05)).summary()
+                         plant=noisy).summary()
     print(f"\nWith the noise and no RBF: HF torque {off['torque_hf_rms_nm_after_first_cycle']:.3f}"
-          f" N·m RMS, max |e| after cycle 3 {after(off['per_cycle_max_abs_error_deg'], 3):.3f}°.\n")
+          f" N·m RMS, max |e| after cycle 3 {after(off['per_cycle_max_abs_error_deg'], 3):.3f}°.")
+    for tau2 in (0.003, 0.005):
+        c = with_controller(cfg, tau2_s=tau2)
+        s = run_simulation(c, cycles=10, speed_kph=1.0, subject="A", plant=noisy).summary()
+        print(f"With the noise and τ2 = {tau2 * 1000:g} ms: HF torque "
+              f"{s['torque_hf_rms_nm_after_first_cycle']:.3f} N·m RMS, max |e| after cycle 3 "
+              f"{after(s['per_cycle_max_abs_error_deg'], 3):.3f}°.")
+    print()
 
 
 def gains(cfg: Config) -> None:
+    ctl = cfg.controller
+    person = cfg.plant.subjects["A"]
+    wearer = WearerConfig(worn=True, height_m=person.height_m, mass_kg=person.mass_kg)
+    excess = axis_model(cfg, wearer).inertia_kgm2 - nominal_model(cfg.model)[1].inertia_kgm2
     print("### The gains: subject A, 1 km/h, 20 cycles, default plant\n")
-    print("c1 = 20 s⁻¹, J − M̂ = 2.12 kg·m² here: the learning condition is c2 > 42.5 N·m·s/rad.\n")
+    print(f"Around the shipped c2 = {ctl.c2_nms_per_rad:g}, Γ = {ctl.adaptation_gain:g}, "
+          f"τ2 = {ctl.tau2_s * 1000:g} ms; c1 = {ctl.c1_per_s:g} s⁻¹, J − M̂ = {excess:.2f} kg·m² "
+          f"here: the learning condition is c2 > {ctl.c1_per_s * excess:.1f} N·m·s/rad.\n")
     print("| c2 (N·m·s/rad) | Γ | τ2 (ms) | max \\|e\\| cycle 2 (°) | cycle 20 (°) | ratio | "
           "RMS(f̂ - f)/RMS(f) | ‖Ŵ‖ change, cycles 16-20 | HF torque, cycles 2-20 (N·m) |")
     print("|---|---|---|---|---|---|---|---|---|")
-    runs = [(c2, 8000.0, 0.003) for c2 in (30.0, 40.0, 60.0, 80.0, 120.0)]
-    runs += [(80.0, g, 0.003) for g in (2000.0, 4000.0, 16000.0)]
-    runs += [(80.0, 8000.0, tau2) for tau2 in (0.002, 0.005)]
+    c2_0, gamma_0, tau2_0 = ctl.c2_nms_per_rad, ctl.adaptation_gain, ctl.tau2_s
+    runs = [(c2, gamma_0, tau2_0) for c2 in (30.0, 40.0, 60.0, c2_0, 120.0)]
+    runs += [(c2_0, g, tau2_0) for g in (4000.0, 8000.0, 16000.0, 48000.0)]
+    runs += [(c2_0, gamma_0, tau2) for tau2 in (0.003, 0.005)]
     for c2, gamma, tau2 in runs:
         c = with_controller(cfg, c2_nms_per_rad=c2, adaptation_gain=gamma, tau2_s=tau2)
         s = run_simulation(c, cycles=20, speed_kph=1.0, subject="A").summary()

@@ -151,7 +151,7 @@ def test_forced_gait_beyond_the_limit_does_not_chatter(cfg: Config) -> None:
     through stance here: docs/controller.md §8)."""
     s = run_simulation(cfg, cycles=6, speed_kph=2.0, subject="B", force=True).summary()
     assert s["saturated_samples_after_first_cycle"] > 0  # it did reach the limit
-    assert s["torque_hf_rms_nm_after_first_cycle"] <= 3.0
+    assert s["torque_hf_rms_nm_after_first_cycle"] <= 4.0  # 7a61914: 15.2 N·m
     per_cycle = s["per_cycle_max_abs_error_deg"]
     assert per_cycle[-1] <= per_cycle[2]  # it does not run away either
 

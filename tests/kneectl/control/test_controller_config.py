@@ -16,8 +16,9 @@ def parsed(edits: dict[str, Any]) -> None:
 def test_shipped_values() -> None:
     cfg = load_config(SOURCE_TREE_CONFIG)
     ctl = cfg.controller
-    assert (ctl.c1_per_s, ctl.c2_nms_per_rad, ctl.tau2_s) == (20.0, 80.0, 0.003)
-    assert (ctl.adaptation_gain, ctl.sigma_modification, ctl.weight_limit_nm) == (8000.0, 0.0, 60.0)
+    assert (ctl.c1_per_s, ctl.c2_nms_per_rad, ctl.tau2_s) == (20.0, 80.0, 0.002)
+    assert (ctl.adaptation_gain, ctl.sigma_modification) == (24000.0, 0.0)
+    assert ctl.weight_limit_nm == 60.0
     assert ctl.torque_slew_nm_per_ms == 5.0 and ctl.virtual_acceleration_max_rad_s2 == 30.0
     assert ctl.rbf.acceleration_centres_rad_s2.values() == tuple(10.0 * k for k in range(-3, 4))
     assert cfg.trajectory.gait.limit_fraction == 0.8
