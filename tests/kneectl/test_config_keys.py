@@ -26,6 +26,7 @@ import yaml
 from kneectl.bus.bringup import Bringup, BringupError
 from kneectl.bus.spec import BusSpec
 from kneectl.config import SOURCE_TREE_CONFIG, Config, ConfigError, edited_yaml, parse_config
+from kneectl.control.feasibility import admit_gait
 from kneectl.control.kernel import ControllerArrays
 from kneectl.control.trajectory import gait_cycle_s, gait_shape
 from kneectl.daemon import service
@@ -72,13 +73,19 @@ def plant(cfg: Config) -> Any:
     return (plant_vector(cfg, None, drive_train=True), plant_vector(cfg, "A", drive_train=True))
 
 
+def admission(cfg: Config) -> Any:
+    """What the daemon predicts of a gait before it starts (peak load, bounds, top speed)."""
+    a = admit_gait(cfg, 1.0)
+    return (a.load, a.torque_bound_nm, a.velocity_bound_dps, a.highest_admissible_speed_kph)
+
+
 def simulation(cfg: Config) -> Any:
     result = run_simulation(cfg, cycles=1)
     return (len(result.data), result.data[:50])
 
 
 def simulation_cycles(cfg: Config) -> Any:
-    return len(run_simulation(cfg, speed_kph=cfg.trajectory.gait.max_speed_kph).data)
+    return len(run_simulation(cfg, speed_kph=cfg.trajectory.gait.max_speed_kph, force=True).data)
 
 
 def configured(cfg: Config) -> Any:
@@ -235,6 +242,7 @@ _PER_SECTION: dict[str, Probe] = {
     "plant.": plant,
     "simulation.": simulation,
     "simulator.": simulator,
+    "wearer.": admission,
 }
 PROBES: dict[str, Probe | str] = {
     "model.gravity_mps2": plant,
@@ -246,6 +254,7 @@ PROBES: dict[str, Probe | str] = {
     "trajectory.gait.max_angle_deg": gait,
     "trajectory.gait.harmonics": gait,
     "trajectory.gait.max_speed_kph": requests,
+    "trajectory.gait.limit_fraction": admission,
     "trajectory.jog.default_speed_dps": requests,
     "trajectory.jog.max_speed_dps": requests,
     "limits.torque_max_nm": controller,
