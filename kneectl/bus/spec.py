@@ -79,4 +79,18 @@ def open_bus(spec: BusSpec, **kwargs: Any) -> can.BusABC:
             sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
         else:
             sock.setsockopt(socket.IPPROTO_IPV6, IPV6_MULTICAST_ALL, 0)
+        _drop_queued(sock)
     return bus
+
+
+def _drop_queued(sock: socket.socket) -> None:
+    """Discard what the socket received before IP_MULTICAST_ALL was cleared: python-can binds
+    and joins inside its constructor, so for a moment the socket heard every group of the
+    host (seen with several test runs at once: another bus's SYNC in a fresh listener). A
+    frame of our own group queued in that instant is dropped with them: a bus opened on a
+    busy bus starts at the next frame."""
+    while True:
+        try:
+            sock.recv(65536, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return
