@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
 """What tools/test-vcan prints from its runs (stdlib only).
 
-    python tools/vcan_stage.py junit REPORT.xml [--gait]
+    python tools/vcan_stage.py junit REPORT.xml... [--gait]
     python tools/vcan_stage.py timing GUEST.json HOST.json --loads "L1" "L2"
 
 ``junit``: one line, ``N tests ran on socketcan:vcan0: P passed, S skipped, F failed, E
-errors``, from pytest's JUnit report; with ``--gait``, a second line with the daemon's gait
-tracking (test_daemon_motion's "max |e| per gait cycle" line, kept in the report by
+errors``, from pytest's JUnit reports (summed); with ``--gait``, a second line with the
+daemon's gait tracking (test_daemon_motion's "max |e| per gait cycle" line, kept in the report by
 ``-o junit_logging=system-out``). Exit 3 without a readable report, 4 when no test passed.
 
 ``timing``: a markdown table of two tools/bench_sim_latency.py --json results (inside UML on
@@ -28,13 +28,15 @@ GAIT_TEST = "test_five_gait_cycles_track_within_a_degree"
 GAIT_LINE = re.compile(r"max \|e\| per gait cycle \(deg\): (\[[^\]]*\])")
 
 
-def junit(path: Path, gait: bool) -> int:
-    try:
-        root = ET.parse(path).getroot()
-    except (OSError, ET.ParseError) as exc:
-        print(f"no test report ({exc})")
-        return 3
-    suites = [root] if root.tag == "testsuite" else list(root.iter("testsuite"))
+def junit(paths: list[Path], gait: bool) -> int:
+    roots = []
+    for path in paths:
+        try:
+            roots.append(ET.parse(path).getroot())
+        except (OSError, ET.ParseError) as exc:
+            print(f"no test report ({exc})")
+            return 3
+    suites = [s for root in roots for s in root.iter("testsuite")]
     kinds = ("tests", "failures", "errors", "skipped")
     n = {k: sum(int(s.get(k, 0)) for s in suites) for k in kinds}
     passed = n["tests"] - n["failures"] - n["errors"] - n["skipped"]
@@ -43,12 +45,12 @@ def junit(path: Path, gait: bool) -> int:
         f"{n['failures']} failed, {n['errors']} errors"
     )
     if gait:
-        print(gait_line(root))
+        print(gait_line(roots))
     return 0 if passed > 0 else 4
 
 
-def gait_line(root: ET.Element) -> str:
-    for case in root.iter("testcase"):
+def gait_line(roots: list[ET.Element]) -> str:
+    for case in (c for root in roots for c in root.iter("testcase")):
         if case.get("name") != GAIT_TEST:
             continue
         if case.find("skipped") is not None:
@@ -110,7 +112,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
     j = sub.add_parser("junit")
-    j.add_argument("report", type=Path)
+    j.add_argument("reports", type=Path, nargs="+")
     j.add_argument("--gait", action="store_true")
     t = sub.add_parser("timing")
     t.add_argument("guest", type=Path)
@@ -118,7 +120,7 @@ def main() -> int:
     t.add_argument("--loads", nargs=2, default=["?", "?"], metavar="LOADAVG")
     args = p.parse_args()
     if args.what == "junit":
-        return junit(args.report, args.gait)
+        return junit(args.reports, args.gait)
     return timing(args.guest, args.host, args.loads)
 
 

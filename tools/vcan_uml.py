@@ -4,7 +4,7 @@ The development and CI kernels here are built without CAN (BRIEF §5). UML is a 
 that runs as an ordinary process: Debian's ``user-mode-linux`` has the CAN modules, and with
 the host's root file system over hostfs the command runs in the project's environment
 (cwd = repository root, ``.venv/bin`` first on PATH) on the same CPU, so Python and numba
-run at native speed; a system call costs ~35 µs (docs/vcan.md).
+run at native speed; a system call costs 7-9 µs, pinned as this tool pins it (docs/vcan.md).
 
     tools/vcan-uml [--timeout S] [--env K=V | --env K ...] -- <command...>
 
