@@ -280,7 +280,7 @@ def init_script(
         f"cd {q(str(ROOT))} || fail 'cd {ROOT} failed'",
         f"export VIRTUAL_ENV={q(str(ROOT / '.venv'))}",
         'export PATH="$VIRTUAL_ENV/bin:$PATH"',
-        "export HOME=/root LANG=C.UTF-8",
+        f"export HOME={q(os.environ.get('HOME', '/root'))} LANG=C.UTF-8",
     ]
     lines += [f"export {k}={q(v)}" for k, v in env.items()]
     lines += [
@@ -314,7 +314,7 @@ def _follow(path: Path, dst: BinaryIO, done: threading.Event) -> None:
             src.close()
 
 
-def uml_command(s: Setup, rundir: Path, memory: str) -> list[str]:
+def uml_command(rundir: Path, memory: str) -> list[str]:
     return [
         str(UML),
         f"mem={memory}",
@@ -359,7 +359,7 @@ def run_uml(
 ) -> int:
     (rundir / "init.sh").write_text(script)
     (rundir / "init.sh").chmod(0o755)
-    cmd = uml_command(s, rundir, memory)
+    cmd = uml_command(rundir, memory)
     host_env = dict(os.environ)
     host_env.pop("LD_PRELOAD", None)
     if xstate != "none":
@@ -395,15 +395,22 @@ def run_uml(
     with console.open("wb") as out:
         # own session: UML's kernel process and the host processes of its tasks are one
         # process group, so one kill ends them all
-        proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            env=host_env,
-            start_new_session=True,
-            preexec_fn=_placement,  # no other thread runs yet: the followers start below
-        )
+        try:
+            proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                env=host_env,
+                start_new_session=True,
+                preexec_fn=_placement,  # no other thread runs yet: the followers start below
+            )
+        except (OSError, subprocess.SubprocessError) as exc:  # e.g. SCHED_FIFO not allowed
+            for sig, h in old.items():
+                signal.signal(sig, h)
+            raise ToolError(
+                EXIT_SETUP, f"cannot start UML on CPU {cpu} at SCHED_FIFO {rt_priority}: {exc}"
+            ) from exc
     for t in followers:
         t.start()
     uml_rc: int | None = None
