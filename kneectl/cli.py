@@ -234,20 +234,23 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="kneectl",
         description="Control software of the adaptive knee exoskeleton.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_simulate(sub)
-    for name in COMMAND_MODULES:
+    for name in modules:
         importlib.import_module(name).register(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # `kneectl run` (systemd starts it) needs its own module only: the design tools' imports
+    # would add to the daemon's start-up and memory (docs/deployment.md)
+    parser = build_parser(("kneectl.daemon.cli",) if argv[:1] == ["run"] else COMMAND_MODULES)
     args = parser.parse_args(argv)
     try:
         code: int = args.func(args)

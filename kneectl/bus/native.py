@@ -16,6 +16,7 @@ import ctypes
 import ctypes.util
 import socket
 import struct
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +52,28 @@ c_mlockall = _libc.mlockall
 c_mlockall.argtypes = [ctypes.c_int]
 c_mlockall.restype = ctypes.c_int
 
+c_mlock = _libc.mlock
+c_mlock.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
+c_mlock.restype = ctypes.c_int
+
+c_pthread_self = _libc.pthread_self
+c_pthread_self.argtypes = []
+c_pthread_self.restype = ctypes.c_ulong
+c_pthread_getattr_np = _libc.pthread_getattr_np
+c_pthread_getattr_np.argtypes = [ctypes.c_ulong, ctypes.c_void_p]
+c_pthread_getattr_np.restype = ctypes.c_int
+c_pthread_attr_getstack = _libc.pthread_attr_getstack
+c_pthread_attr_getstack.argtypes = [
+    ctypes.c_void_p,
+    ctypes.POINTER(ctypes.c_void_p),
+    ctypes.POINTER(ctypes.c_size_t),
+]
+c_pthread_attr_getstack.restype = ctypes.c_int
+c_pthread_attr_destroy = _libc.pthread_attr_destroy
+c_pthread_attr_destroy.argtypes = [ctypes.c_void_p]
+c_pthread_attr_destroy.restype = ctypes.c_int
+PTHREAD_ATTR_BYTES = 128  # sizeof(pthread_attr_t) is 56 (x86-64) or 64 (aarch64)
+
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 MSG_DONTWAIT = 0x40
@@ -58,6 +81,7 @@ POLLIN = 0x0001
 PR_SET_TIMERSLACK = 29
 MCL_CURRENT = 1
 MCL_FUTURE = 2
+MCL_ONFAULT = 4
 
 NS_PER_S = 1_000_000_000
 
@@ -125,11 +149,70 @@ def set_timer_slack_ns(slack_ns: int) -> bool:
     return bool(c_prctl(PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0)
 
 
+# What stays in RAM (docs/deployment.md, "Footprint"). mlockall(MCL_CURRENT | MCL_FUTURE)
+# faulted in and locked every page the process maps, used or not: all of libllvmlite and
+# every reserved heap and stack page, 417 MB. With MCL_ONFAULT a page is locked when it is
+# first touched: whatever the cycle has run or written stays resident, nothing else is
+# brought in. The cycle's own arrays and the top of its thread's stack are then faulted in
+# and locked up front (lock_arrays, lock_thread_stack), so that its first pass over the
+# telemetry ring or a deeper call takes no page fault either.
+CYCLE_STACK_BYTES = 256 * 1024  # the cycle thread's stack locked from its top
+
+
 def lock_memory() -> int:
-    """mlockall(MCL_CURRENT | MCL_FUTURE); 0 on success, else errno."""
-    if c_mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+    """mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT); 0 on success, else errno."""
+    if c_mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
         return 0
     return ctypes.get_errno()
+
+
+def lock_range(address: int, nbytes: int) -> int:
+    """mlock: fault in and lock the pages of ``nbytes`` at ``address``; 0, else errno."""
+    if nbytes <= 0 or c_mlock(address, nbytes) == 0:
+        return 0
+    return ctypes.get_errno()
+
+
+def arrays_in(group: object) -> Iterator[np.ndarray]:
+    """Every array in a (nested) tuple of arrays, such as the cycle's arguments."""
+    if isinstance(group, np.ndarray):
+        yield group
+    elif isinstance(group, tuple):
+        for item in group:
+            yield from arrays_in(item)
+
+
+def lock_arrays(arrays: Iterable[np.ndarray]) -> int:
+    """Fault in and lock every page of these arrays' buffers; 0, else the first errno."""
+    for a in arrays:
+        error = lock_range(a.ctypes.data, a.nbytes)
+        if error:
+            return error
+    return 0
+
+
+def thread_stack() -> tuple[int, int]:
+    """The calling thread's stack as (lowest address, size in bytes); it grows down."""
+    attr = ctypes.create_string_buffer(PTHREAD_ATTR_BYTES)
+    error = c_pthread_getattr_np(c_pthread_self(), attr)
+    if error:
+        raise OSError(error, "pthread_getattr_np failed")
+    try:
+        low = ctypes.c_void_p()
+        size = ctypes.c_size_t()
+        error = c_pthread_attr_getstack(attr, ctypes.byref(low), ctypes.byref(size))
+        if error:
+            raise OSError(error, "pthread_attr_getstack failed")
+        return int(low.value or 0), int(size.value)
+    finally:
+        c_pthread_attr_destroy(attr)
+
+
+def lock_thread_stack(nbytes: int = CYCLE_STACK_BYTES) -> int:
+    """Fault in and lock the top ``nbytes`` of the calling thread's stack; 0, else errno."""
+    low, size = thread_stack()
+    nbytes = min(nbytes, size)
+    return lock_range(low + size - nbytes, nbytes)
 
 
 @dataclass

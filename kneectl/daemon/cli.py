@@ -88,6 +88,12 @@ def _call(args: argparse.Namespace, body: dict[str, Any]) -> tuple[int, dict[str
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    import gc
+
+    # start-up makes a few hundred thousand objects that live as long as the process (numba's
+    # registries, above all): collecting them on the way costs ~0.2 s of the start-up
+    # (docs/deployment.md). Daemon.start collects once, freezes them and turns it back on.
+    gc.disable()
     from kneectl.bus.spec import BusSpecError
     from kneectl.config import load_config
     from kneectl.daemon.service import Daemon, StartupError, configured

@@ -247,6 +247,12 @@ class ControlLoop:
 
     def _thread_main(self, ready: threading.Event) -> None:
         self.realtime = realtime_setup(self.cfg.daemon)
+        # the pages the cycle uses are in RAM before it starts (kneectl/bus/native.py)
+        error = native.lock_arrays(native.arrays_in(self._args())) or native.lock_thread_stack()
+        if error:
+            self.realtime.warnings.append(
+                f"the cycle's arrays and stack are not locked in memory ({os.strerror(error)})"
+            )
         ready.set()
         try:
             self.cycles_run = int(run_loop(*self._args()))

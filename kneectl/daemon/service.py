@@ -151,6 +151,7 @@ class Daemon:
                 network.disconnect()  # the cycle owns the bus from here on
         gc.collect()
         gc.freeze()  # start-up's objects never need scanning again
+        gc.enable()  # `kneectl run` turned it off for the start-up
         self.notifier.ready()
 
     def _open_control_socket(self) -> ControlServer:

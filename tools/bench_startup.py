@@ -1,0 +1,309 @@
+#!/usr/bin/env python3
+"""Start-up to READY and memory of the daemon as its own process, against firmware_sim.
+
+    .venv/bin/python tools/bench_startup.py [--runs 5] [--python PY] [--baseline PY]
+                                            [--bus socketcan:vcan0]
+
+``kneectl run`` is started the way systemd starts it: a process of its own, JSON logs, and a
+``NOTIFY_SOCKET`` that this tool listens on. Start-up is the time from the spawn to the
+daemon's ``READY=1``. The first run uses an empty numba cache (``NUMBA_CACHE_DIR``: the
+first boot of a fresh install, which compiles the cycle); the others find it warm. About a
+second after READY the tool reads the daemon's /proc/PID/status and smaps: RSS, what of it is
+locked (VmLck), anonymous and file-backed memory and the largest mappings. Then SIGTERM and
+the time to exit 0.
+
+``--python`` runs another checkout's daemon (its venv's python, with that checkout as the
+working directory); ``--baseline`` a second one whose runs alternate with the first's, for a
+comparison in one run on a machine whose load comes and goes. The config is
+etc/kneectl.yaml with kneectl.demo.NON_REALTIME_EDITS (this machine's stalls), on a fresh
+udp_multicast group unless ``--bus`` says otherwise. Markdown on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from kneectl.config import default_config_path, edited_yaml  # noqa: E402
+from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
+
+READY_TIMEOUT_S = 120.0
+
+
+@dataclass
+class Run:
+    cache: str  # "cold" or "warm"
+    ready_s: float
+    logged_s: dict[str, float]  # event name → seconds after the spawn
+    status_kb: dict[str, int]
+    mappings_kb: list[tuple[str, int, int]]  # (name, Rss kB, Locked kB), largest first
+    stop_s: float
+    exit_code: int | None
+    errors: list[str] = field(default_factory=list)
+
+
+def proc_status_kb(pid: int) -> dict[str, int]:
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if value.strip().endswith("kB"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+def mappings_kb(pid: int) -> list[tuple[str, int, int]]:
+    """Rss and Locked per mapped file (anonymous memory as one row), largest first."""
+    rss: dict[str, int] = defaultdict(int)
+    locked: dict[str, int] = defaultdict(int)
+    name = "[anonymous]"
+    for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+        head = line.split(maxsplit=5)
+        if len(head) >= 5 and "-" in head[0] and ":" not in head[0]:
+            path = head[5].strip() if len(head) == 6 else ""
+            name = Path(path).name if path.startswith("/") else (path or "[anonymous]")
+            if name.startswith("[stack"):
+                name = "[stack]"
+        elif line.startswith("Rss:"):
+            rss[name] += int(line.split()[1])
+        elif line.startswith("Locked:"):
+            locked[name] += int(line.split()[1])
+    return sorted(((n, rss[n], locked[n]) for n in rss), key=lambda r: -r[1])
+
+
+def dir_kb(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) // 1024
+
+
+@contextlib.contextmanager
+def notify_socket(path: Path) -> Iterator[socket.socket]:
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    try:
+        yield sock
+    finally:
+        sock.close()
+
+
+def wait_ready(sock: socket.socket, proc: subprocess.Popen[bytes], t0: float) -> float:
+    deadline = t0 + READY_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the daemon exited with {proc.returncode} before READY")
+        sock.settimeout(0.05)
+        try:
+            data = sock.recv(4096)
+        except TimeoutError:
+            continue
+        if b"READY=1" in data.split(b"\n"):
+            return time.monotonic() - t0
+    raise RuntimeError(f"no READY=1 within {READY_TIMEOUT_S} s")
+
+
+def logged_times(log: Path, t0_wall: float) -> dict[str, float]:
+    """The first time each event was logged, in seconds after the spawn."""
+    out: dict[str, float] = {}
+    for line in log.read_text(errors="replace").splitlines():
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            continue
+        if not isinstance(entry, dict) or "timestamp" not in entry:
+            continue
+        t = datetime.fromisoformat(entry["timestamp"].replace("Z", "+00:00")).timestamp()
+        out.setdefault(str(entry.get("event")), t - t0_wall)
+    return out
+
+
+def one_run(
+    python: str, cwd: Path, config: Path, bus: str, cache: Path, work: Path, label: str
+) -> Run:
+    notify_path = work / f"notify-{label}"
+    log = work / f"daemon-{label}.log"
+    env = {
+        **os.environ,
+        "NOTIFY_SOCKET": str(notify_path),
+        "NUMBA_CACHE_DIR": str(cache),
+        "PYTHONDONTWRITEBYTECODE": "1",
+    }
+    env.pop("WATCHDOG_USEC", None)
+    cmd = [
+        python, "-m", "kneectl", "run", "--config", str(config), "--bus", bus,
+        "--socket", str(work / f"control-{label}.sock"),
+        "--telemetry-dir", str(work / "telemetry"), "--log-format", "json",
+    ]  # fmt: skip
+    cold = not any(cache.rglob("*.nbi")) if cache.exists() else True
+    with notify_socket(notify_path) as sock, log.open("wb") as out:
+        t0_wall = time.time()
+        t0 = time.monotonic()
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=cwd, env=env)
+        try:
+            ready_s = wait_ready(sock, proc, t0)
+            time.sleep(1.0)
+            status = proc_status_kb(proc.pid)
+            maps = mappings_kb(proc.pid)
+            t_stop = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(30)
+            stop_s = time.monotonic() - t_stop
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+    errors = [
+        line for line in log.read_text(errors="replace").splitlines()
+        if '"level": "error"' in line
+    ]  # fmt: skip
+    return Run(
+        "cold" if cold else "warm",
+        ready_s,
+        logged_times(log, t0_wall),
+        status,
+        maps,
+        stop_s,
+        code,
+        errors,
+    )
+
+
+@contextlib.contextmanager
+def firmware_sim(python: str, cwd: Path, config: Path, bus: str, log: Path) -> Iterator[None]:
+    with log.open("wb") as out:
+        proc = subprocess.Popen(
+            [python, "-m", "firmware_sim", "--bus", bus, "--config", str(config)],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            cwd=cwd,
+        )
+        try:
+            time.sleep(3.0)  # its own start-up (its numba cache is warm after the first run)
+            if proc.poll() is not None:
+                raise RuntimeError(f"firmware_sim exited with {proc.returncode}: see {log}")
+            yield
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def mb(kb: int) -> str:
+    return f"{kb / 1024:.1f}"
+
+
+def report(runs: list[Run], cache_kb: int, python: str) -> str:
+    load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    out = [
+        f"Daemon `{python} -m kneectl run`; machine {platform.node()}, {os.cpu_count()} CPUs, "
+        f"load average {load} at the end; numba cache after the first run "
+        f"{cache_kb / 1024:.1f} MB.",
+        "",
+        "| run | cache | READY s | imports done s | cycle compiled s | RSS MB | locked MB "
+        "| anonymous MB | file MB | SIGTERM → exit s | exit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    nan = float("nan")
+    for i, r in enumerate(runs):
+        st = r.status_kb
+        locked = sum(lck for _, _, lck in r.mappings_kb)
+        cells = [
+            str(i + 1),
+            r.cache,
+            f"{r.ready_s:.3f}",
+            f"{r.logged_s.get('starting', nan):.3f}",
+            f"{r.logged_s.get('control cycle compiled', nan):.3f}",
+            mb(st.get("VmRSS", 0)),
+            mb(locked),
+            mb(st.get("RssAnon", 0)),
+            mb(st.get("RssFile", 0) + st.get("RssShmem", 0)),
+            f"{r.stop_s:.2f}",
+            str(r.exit_code),
+        ]
+        out.append("| " + " | ".join(cells) + " |")
+    warm = [r.ready_s for r in runs if r.cache == "warm"]
+    if warm:
+        out.append(
+            f"\nWarm start-up to READY: median {statistics.median(warm):.3f} s "
+            f"(min {min(warm):.3f}, max {max(warm):.3f}, {len(warm)} runs)"
+        )
+    out += [
+        "",
+        "Largest mappings of the last run, resident / locked MB (locked: smaps' Locked,",
+        "shared pages split between the processes that map them):",
+        "",
+    ]
+    out += [f"- {name}: {mb(rss)} / {mb(lck)}" for name, rss, lck in runs[-1].mappings_kb[:8]]
+    for i, r in enumerate(runs):
+        for line in r.errors:
+            out.append(f"\nrun {i + 1} logged an error: {line}")
+    return "\n".join(out)
+
+
+def checkout_of(python: str) -> Path:
+    """The checkout a venv's python belongs to (<checkout>/.venv/bin/python), else this one."""
+    cwd = Path(python).parent.parent.parent
+    return cwd if (cwd / "kneectl").is_dir() else ROOT
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument("--runs", type=int, default=5, help="the first one on an empty cache")
+    parser.add_argument("--python", default=sys.executable, help="the daemon's interpreter")
+    parser.add_argument(
+        "--baseline", help="another daemon's interpreter: its runs alternate with these"
+    )
+    parser.add_argument("--bus", help="INTERFACE:CHANNEL (default: a fresh udp_multicast group)")
+    parser.add_argument("--keep", type=Path, help="keep the logs and the caches here")
+    args = parser.parse_args()
+    # a venv's python: made absolute, not resolved (that would leave the venv)
+    pythons = [str(Path(p).absolute()) for p in (args.python, args.baseline) if p]
+    pid = os.getpid() & 0xFFFF
+    bus = args.bus or f"udp_multicast:239.204.{pid >> 8}.{pid & 0xFF}"
+    runs: dict[str, list[Run]] = {p: [] for p in pythons}
+    cache_kb: dict[str, int] = {}
+    with tempfile.TemporaryDirectory(prefix="bench-startup-") as tmp:
+        work = args.keep or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        config = work / "kneectl.yaml"
+        config.write_text(edited_yaml(default_config_path(), NON_REALTIME_EDITS))
+        sim_python = pythons[-1]
+        with firmware_sim(sim_python, checkout_of(sim_python), config, bus, work / "sim.log"):
+            for i in range(args.runs):
+                for j, python in enumerate(pythons):
+                    cache = work / f"numba-cache-{j}"
+                    if i == 0:
+                        shutil.rmtree(cache, ignore_errors=True)
+                    label = f"{j}-{i + 1}"
+                    runs[python].append(
+                        one_run(python, checkout_of(python), config, bus, cache, work, label)
+                    )
+                    if i == 0:
+                        cache_kb[python] = dir_kb(cache)
+    command = " ".join(["tools/bench_startup.py", *sys.argv[1:]])
+    print(f"Command: `{Path(sys.executable).name} {command}`\n")
+    for python in pythons:
+        print(report(runs[python], cache_kb[python], python) + "\n")
+    return 0 if all(r.exit_code == 0 for rs in runs.values() for r in rs) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
