@@ -14,7 +14,6 @@ file system, same paths and file stamps). Prints what it compiled and how long i
 from __future__ import annotations
 
 import os
-import socket
 import sys
 import time
 from pathlib import Path
@@ -27,27 +26,13 @@ def main() -> int:
     t0 = time.perf_counter()
     import numpy as np
 
-    from kneectl.bus import native
-    from kneectl.bus.frames import WIRE_UDP_MULTICAST
     from kneectl.config import load_config
-    from kneectl.daemon.engine import ControlLoop
     from kneectl.plant import advance, plant_vector
+    from kneectl.warm import warm_daemon
 
     cfg = load_config()
     imported_s = time.perf_counter() - t0
-    # a socket only for its fd and address: nothing is sent or joined
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    bus = native.BusSocket(
-        sock,
-        WIRE_UDP_MULTICAST,
-        np.zeros(16, np.uint8),
-        np.zeros(8, np.uint8),
-        "warm-up",
-    )
-    try:
-        loop_s = ControlLoop(cfg, bus).compile()
-    finally:
-        sock.close()
+    loop_s = warm_daemon()
     t1 = time.perf_counter()
     advance(plant_vector(cfg, "A", drive_train=True), np.zeros(2), 0.0, 1e-4, 1)
     plant_s = time.perf_counter() - t1

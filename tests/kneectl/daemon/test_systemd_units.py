@@ -17,7 +17,7 @@ import pytest
 from tests.busutil import REPO_ROOT
 
 UNITS = REPO_ROOT / "systemd"
-INSTALLED = "/opt/kneectl/.venv/bin/kneectl"
+INSTALLED = "/opt/kneectl/venv/bin/kneectl"
 
 
 def analyze(*args: str) -> subprocess.CompletedProcess[str]:
