@@ -257,6 +257,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"kneectl: config error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except PermissionError as exc:
+        print(f"kneectl: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
     return code

@@ -29,6 +29,12 @@ class Client:
         except (FileNotFoundError, ConnectionRefusedError) as exc:
             self.sock.close()
             raise DaemonUnavailableError(path) from exc
+        except PermissionError:
+            self.sock.close()
+            raise PermissionError(
+                f"not allowed to use the control socket {path}: members of the daemon's group "
+                "may (under systemd: usermod -aG kneectl NAME, then log in again)"
+            ) from None
         self._buffer = b""
 
     def request(self, body: dict[str, Any]) -> dict[str, Any]:
