@@ -19,6 +19,13 @@ EXIT_USAGE = 2
 # Modules that add subcommands: each has ``register(subparsers)``; the parser they add sets
 # ``func`` to a callable taking the parsed arguments and returning the exit status.
 COMMAND_MODULES: tuple[str, ...] = ("kneectl.daemon.cli", "kneectl.demo", "kneectl.design.cli")
+# The daemon and the commands that talk to it need kneectl.daemon.cli alone: not the other
+# modules' imports (numba, which an operator's `kneectl status` has no cache directory for),
+# nor their time at the daemon's start-up (docs/deployment.md). tests/kneectl/test_cli.py
+# checks that these are the commands kneectl.daemon.cli registers.
+DAEMON_COMMANDS = frozenset(
+    {"run", "status", "enable", "disable", "stop", "reset", "gait", "jog", "plot"}
+)
 
 
 def _positive_int(text: str) -> int:
@@ -248,9 +255,8 @@ def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentP
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    # `kneectl run` (systemd starts it) needs its own module only: the design tools' imports
-    # would add to the daemon's start-up and memory (docs/deployment.md)
-    parser = build_parser(("kneectl.daemon.cli",) if argv[:1] == ["run"] else COMMAND_MODULES)
+    daemon_only = bool(argv) and argv[0] in DAEMON_COMMANDS
+    parser = build_parser(("kneectl.daemon.cli",) if daemon_only else COMMAND_MODULES)
     args = parser.parse_args(argv)
     try:
         code: int = args.func(args)

@@ -18,6 +18,7 @@ import socket
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -55,6 +56,14 @@ c_mlockall.restype = ctypes.c_int
 c_mlock = _libc.mlock
 c_mlock.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
 c_mlock.restype = ctypes.c_int
+
+c_munlock = _libc.munlock
+c_munlock.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
+c_munlock.restype = ctypes.c_int
+c_madvise = _libc.madvise
+c_madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+c_madvise.restype = ctypes.c_int
+MADV_DONTNEED = 4
 
 c_pthread_self = _libc.pthread_self
 c_pthread_self.argtypes = []
@@ -189,6 +198,30 @@ def lock_arrays(arrays: Iterable[np.ndarray]) -> int:
         if error:
             return error
     return 0
+
+
+def release_library(name: str, smaps: str = "/proc/self/smaps") -> int:
+    """Unlock and drop this process's pages of a shared library's code and constants when
+    nothing runs it any more (LLVM, once the cycle is linked): the pages stay in the page
+    cache, shared and reclaimable, and come back if touched. Only mappings that hold the
+    file's own bytes are dropped: none that is writable or has a private copy of a page
+    (the dynamic loader's relocations, made read-only after), whose contents would be lost.
+    Returns the bytes of the mappings released."""
+    released = 0
+    vma: tuple[int, int] | None = None
+    for line in Path(smaps).read_text().splitlines():
+        fields = line.split()
+        if fields and "-" in fields[0] and not fields[0].endswith(":"):
+            ours = len(fields) == 6 and Path(fields[5]).name == name and "w" not in fields[1]
+            start, end = (int(x, 16) for x in fields[0].split("-"))
+            vma = (start, end) if ours else None
+        elif vma is not None and fields[:1] == ["Anonymous:"]:
+            start, end = vma
+            clean = int(fields[1]) == 0
+            if clean and c_munlock(start, end - start) == 0:
+                released += (end - start) * (c_madvise(start, end - start, MADV_DONTNEED) == 0)
+            vma = None
+    return released
 
 
 def thread_stack() -> tuple[int, int]:

@@ -152,6 +152,9 @@ class Daemon:
         gc.collect()
         gc.freeze()  # start-up's objects never need scanning again
         gc.enable()  # `kneectl run` turned it off for the start-up
+        # LLVM linked the cycle and has nothing more to do: its ~70 MB of code need not stay
+        # locked in this process (docs/deployment.md, "Footprint")
+        native.release_library("libllvmlite.so")
         self.notifier.ready()
 
     def _open_control_socket(self) -> ControlServer:

@@ -12,6 +12,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -50,3 +51,33 @@ def test_without_the_lock_the_ring_ahead_of_the_cycle_is_not_in_ram() -> None:
     assert report["cycles"] > 0, report
     assert report["unlocked_pages"]["telemetry ring"] > 0, report
     assert report["unlocked_pages"]["status"] > 0, report
+
+
+def mapped_kb(name: str) -> int:
+    """Resident kB of this process's read-only mappings of the library ``name``."""
+    total = 0
+    current = False
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        fields = line.split()
+        if fields and "-" in fields[0] and not fields[0].endswith(":"):
+            current = len(fields) == 6 and Path(fields[5]).name == name and "w" not in fields[1]
+        elif current and line.startswith("Rss:"):
+            total += int(fields[1])
+    return total
+
+
+def test_llvms_code_is_dropped_after_start_up_and_comes_back_when_needed() -> None:
+    from numba import njit
+
+    from kneectl.bus import native
+
+    @njit(cache=False)
+    def add(a: float, b: float) -> float:  # pragma: no cover - jitted
+        return a + b
+
+    add(1.0, 2.0)  # LLVM at work: its code is resident
+    before = mapped_kb("libllvmlite.so")
+    assert before > 1024, before
+    assert native.release_library("libllvmlite.so") > 0
+    assert mapped_kb("libllvmlite.so") < before / 4
+    assert add(1, 2) == 3  # a new signature: compiled again, the code faulted back in
