@@ -31,7 +31,7 @@ wait_for() {  # wait_for SECONDS COMMAND...: until COMMAND succeeds
         sleep 0.5
     done
 }
-state_is() { [ "$(runuser -u operator -- kneectl status --json | python3 -c 'import json,sys; print(json.load(sys.stdin)["state"])')" = "$1" ]; }
+state_is() { [ "$(runuser -u therapist -- kneectl status --json | python3 -c 'import json,sys; print(json.load(sys.stdin)["state"])')" = "$1" ]; }
 heartbeat_on_can0() {  # the simulated drive's heartbeat (0x701) is on the bus
     "$PY" -c "
 import can, sys
@@ -57,8 +57,9 @@ check "unit known to systemd" systemctl cat kneectl.service
 check "enabled at boot" systemctl is-enabled kneectl.service
 check "numba cache warmed" test -n "$(find /var/cache/kneectl/numba -name '*.nbi' -print -quit)"
 du -sk /var/cache/kneectl/numba | awk '{printf "TIME numba_cache_mb %.3f\n", $1/1024}'
-useradd -M -s /usr/sbin/nologin -G kneectl operator
-useradd -M -s /usr/sbin/nologin outsider
+# a therapist who runs the exoskeleton (in the group kneectl) and a user who is not
+check "users therapist (group kneectl) and visitor" sh -c \
+    "useradd -M -s /usr/sbin/nologin -G kneectl therapist && useradd -M -s /usr/sbin/nologin visitor"
 
 echo "== can0: a vcan, brought up by systemd-networkd from 80-can0.network"
 modprobe vcan
@@ -89,10 +90,10 @@ timing start_warm_systemctl "$(since "$t")"
 timing ready_warm "$(ready_s)"
 check "active" systemctl is-active kneectl
 check "status as a member of kneectl: READY" state_is READY
-runuser -u operator -- kneectl status
-check "status as another user: refused" sh -c "! runuser -u outsider -- kneectl status 2> $out/outsider.txt"
-check "refusal says why" grep -q "not allowed to use the control socket" "$out/outsider.txt"
-cat "$out/outsider.txt"
+runuser -u therapist -- kneectl status
+check "status as another user: refused" sh -c "! runuser -u visitor -- kneectl status 2> $out/visitor.txt"
+check "refusal says why" grep -q "not allowed to use the control socket" "$out/visitor.txt"
+cat "$out/visitor.txt"
 pid=$(systemctl show -p MainPID --value kneectl)
 grep -E "VmRSS|VmLck|RssAnon|RssFile" "/proc/$pid/status"
 awk '/VmRSS/ {printf "TIME rss_mb %.3f\n", $2/1024}' "/proc/$pid/status"
@@ -118,7 +119,7 @@ timing ready_cold "$(ready_s)"
 echo "== a fault: the simulated nodes go away"
 systemctl stop firmware-sim
 check "FAULT" wait_for 60 state_is FAULT
-runuser -u operator -- kneectl status
+runuser -u therapist -- kneectl status
 check "the fault in the journal with priority 3" sh -c \
     "journalctl -u kneectl -p 3..3 -o cat | grep -q '\"event\": \"fault\"'"
 check "READY logged with priority 6" sh -c "journalctl -u kneectl -p 6..6 -o cat | grep -q '\"event\": \"ready\"'"

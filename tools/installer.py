@@ -211,20 +211,10 @@ def install_release(
             + (f", offline from {wheels}" if wheels else "")
             + ")"
         )
-        run(
-            [
-                py,
-                "-m",
-                "pip",
-                "install",
-                "--quiet",
-                "--no-compile",
-                "--require-hashes",
-                *source,
-                "-r",
-                reqs,
-            ]
-        )
+        # not --quiet: when the lock and the wheel's bounds disagree, pip's explanation of
+        # the conflict is in its ordinary output (shown when the install fails)
+        pip = [py, "-m", "pip", "install", "--no-compile", "--require-hashes", *source]
+        run([*pip, "-r", reqs])
         run([py, "-m", "pip", "check"])
         # the venv's own setuptools (ensurepip's) is not in the lock: the daemon never uses
         # it, and its .pth hook would run at every start
