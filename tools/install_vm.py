@@ -210,7 +210,12 @@ def bench_config(out: Path) -> None:
     from tests.integration.daemon_util import daemon_config
 
     with tempfile.TemporaryDirectory() as tmp:
-        path = daemon_config(Path(tmp), {"bus.interface": "socketcan", "bus.channel": "can0"})
+        edits = {
+            "bus.interface": "socketcan",
+            "bus.channel": "can0",
+            "daemon.socket_group": "kneectl",
+        }
+        path = daemon_config(Path(tmp), edits)
         shutil.copy(path, out)
 
 

@@ -13,8 +13,9 @@ wheel, so that the machine needs no network). What it does, and prints as it goe
   exactly requirements/runtime.lock (every file's hash checked; a version outside the
   wheel's bounds is refused), its .pyc compiled; /opt/kneectl/venv points at it (the
   previous release stays for --rollback; older ones are removed);
-- /etc/kneectl/kneectl.yaml: etc/kneectl.yaml on the exoskeleton's bus (socketcan:can0). An
-  edited config is never overwritten: the new default goes beside it as kneectl.yaml.dist.
+- /etc/kneectl/kneectl.yaml: etc/kneectl.yaml on the exoskeleton's bus (socketcan:can0),
+  the control socket for the group kneectl. An edited config is never overwritten: the new
+  default goes beside it as kneectl.yaml.dist.
   The config in place is checked with the new release;
 - the units (kneectl.service, kneectl-vcan0.service for test rigs) in
   /usr/local/lib/systemd/system, 80-can0.network and 80-can0.link in
@@ -68,7 +69,13 @@ UNITS = ("kneectl.service", "kneectl-vcan0.service")
 NETWORK_FILES = ("80-can0.network", "80-can0.link")
 DOCS = ("deployment.md", "daemon.md")  # the unit's Documentation=
 SYSUSERS_LINE = f'u {USER} - "kneectl control daemon" {STATE} /usr/sbin/nologin\n'
-PRODUCTION_BUS = {"interface": "socketcan", "channel": "can0"}
+# etc/kneectl.yaml is the development default; on the exoskeleton: its CAN bus, and the
+# control socket open to the group kneectl (the server refuses other users)
+PRODUCTION = {
+    ("bus", "interface"): "socketcan",
+    ("bus", "channel"): "can0",
+    ("daemon", "socket_group"): USER,
+}
 KEEP_RELEASES = 2  # the current one and the one --rollback returns to
 
 
@@ -257,17 +264,19 @@ def prune_releases(at: Layout, keep: str) -> None:
 
 
 def production_config(source: Path) -> str:
-    """etc/kneectl.yaml, comments and all, on the exoskeleton's bus (socketcan:can0)."""
+    """etc/kneectl.yaml, comments and all, with PRODUCTION's values."""
     text = source.read_text()
-    match = re.search(r"^bus:.*\n((?:[ #].*\n|\n)*)", text, re.M)
-    if not match:
-        raise InstallError(f"{source}: no bus: section")
-    section = match.group(1)
-    for key, value in PRODUCTION_BUS.items():
-        section, n = re.subn(rf"^(  {key}:\s*)\S+", rf"\g<1>{value}", section, count=1, flags=re.M)
+    for (section, key), value in PRODUCTION.items():
+        match = re.search(rf"^{section}:.*\n((?:[ #].*\n|\n)*)", text, re.M)
+        if not match:
+            raise InstallError(f"{source}: no {section}: section")
+        body, n = re.subn(
+            rf"^(  {key}:[ \t]*)(\S+|\"\")", rf"\g<1>{value}", match.group(1), count=1, flags=re.M
+        )
         if n != 1:
-            raise InstallError(f"{source}: no bus.{key} to set")
-    return text[: match.start(1)] + section + text[match.end(1) :]
+            raise InstallError(f"{source}: no {section}.{key} to set")
+        text = text[: match.start(1)] + body + text[match.end(1) :]
+    return text
 
 
 def install_config(at: Layout, default: str) -> None:
@@ -276,7 +285,7 @@ def install_config(at: Layout, default: str) -> None:
     target.parent.chmod(0o755)
     if not target.exists():
         target.write_text(default)
-        say(f"{CONFIG}: installed (bus socketcan:can0)")
+        say(f"{CONFIG}: installed (bus socketcan:can0, socket group {USER})")
     elif target.read_text() == default:
         say(f"{CONFIG}: already the default")
     elif shipped.exists() and target.read_text() == shipped.read_text():

@@ -157,7 +157,10 @@ def test_the_config_is_the_default_on_the_exoskeletons_bus(staged: Path) -> None
     default = yaml.safe_load((REPO_ROOT / "etc/kneectl.yaml").read_text())
     assert installed["bus"]["interface"] == "socketcan"
     assert installed["bus"]["channel"] == "can0"
+    # the server lets only root, its own user and this group use the socket
+    assert installed["daemon"]["socket_group"] == "kneectl"
     installed["bus"] = default["bus"]
+    installed["daemon"]["socket_group"] = default["daemon"]["socket_group"]
     assert installed == default
     text = (staged / "etc/kneectl/kneectl.yaml").read_text()
     assert "# kneectl configuration" in text  # comments kept
@@ -181,10 +184,17 @@ def test_a_second_install_keeps_an_edited_config_and_puts_the_new_default_beside
     assert "edited here, kept" in proc.stdout
 
 
-def test_an_unedited_config_follows_the_new_default() -> None:
+def test_the_production_values_are_set_in_their_sections_only() -> None:
     text = installer.production_config(REPO_ROOT / "etc/kneectl.yaml")
-    assert "\n  interface: socketcan" in text and "\n  channel: can0" in text
-    assert text.count("socketcan") >= 1 and "udp_multicast      #" not in text
+    source = (REPO_ROOT / "etc/kneectl.yaml").read_text()
+    changed = [
+        (a, b) for a, b in zip(source.splitlines(), text.splitlines(), strict=True) if a != b
+    ]
+    assert [b.split("#")[0].strip() for _, b in changed] == [
+        "interface: socketcan",
+        "channel: can0",
+        "socket_group: kneectl",
+    ]
 
 
 def fake_wheel(directory: Path, name: str, version: str) -> Path:
@@ -271,3 +281,17 @@ def test_uninstall_keeps_configs_telemetry_and_the_fault_latch(
     assert (root / "etc/kneectl/kneectl.yaml").is_file()
     assert telemetry.is_file() and latch.is_file()
     assert "kept /etc/kneectl" in proc.stdout
+
+
+def test_an_unedited_config_follows_the_new_default(staged: Path, tmp_path: Path) -> None:
+    root = tmp_path / "unedited"
+    shutil.copytree(staged, root, symlinks=True)
+    old_default = "# the default an older release shipped\n"
+    (root / "opt/kneectl/shipped-kneectl.yaml").write_text(old_default)
+    (root / "etc/kneectl/kneectl.yaml").write_text(old_default)  # as shipped: not edited
+    proc = install(root, "--no-warm")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "replaced by the new default" in proc.stdout
+    new = (staged / "etc/kneectl/kneectl.yaml").read_text()
+    assert (root / "etc/kneectl/kneectl.yaml").read_text() == new
+    assert not (root / "etc/kneectl/kneectl.yaml.dist").exists()
