@@ -220,8 +220,8 @@ def install_release(
         )
         # not --quiet: when the lock and the wheel's bounds disagree, pip's explanation of
         # the conflict is in its ordinary output (shown when the install fails)
-        pip = [py, "-m", "pip", "install", "--no-compile", "--require-hashes", *source]
-        run([*pip, "-r", reqs])
+        pip: list[str | Path] = [py, "-m", "pip", "install", "--no-compile", "--require-hashes"]
+        run([*pip, *source, "-r", reqs])
         run([py, "-m", "pip", "check"])
         # the venv's own setuptools (ensurepip's) is not in the lock: the daemon never uses
         # it, and its .pth hook would run at every start

@@ -99,7 +99,9 @@ class ControlServer:
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         sock.bind(str(self.path))
         os.chmod(self.path, mode)
-        if group:
+        # the socket is born with the daemon's own group: chown only to another one (under
+        # systemd the unit's system-call filter refuses chown, and its Group= is this one)
+        if group and grp.getgrnam(group).gr_gid != os.getegid():
             os.chown(self.path, -1, grp.getgrnam(group).gr_gid)
         sock.listen(16)
         sock.setblocking(False)

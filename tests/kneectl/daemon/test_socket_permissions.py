@@ -1,4 +1,5 @@
-"""A user outside the daemon's group is told so, not shown a traceback or "no daemon"."""
+"""Who may use the control socket: a user outside the daemon's group is told so, and the
+socket gets the configured group without a chown where the unit forbids one."""
 
 from __future__ import annotations
 
@@ -44,3 +45,24 @@ def test_status_as_a_user_the_socket_refuses(tmp_path: Path) -> None:
     assert proc.returncode == 1, proc.stderr
     assert "not allowed to use the control socket" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_the_daemons_own_group_needs_no_chown(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Under systemd the unit's SystemCallFilter (~@privileged) refuses chown with EPERM;
+    the socket already has the daemon's group, which is the configured one there."""
+    import grp
+
+    from kneectl.daemon.server import ControlServer
+
+    def refused(*_: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "chown", refused)
+    own = grp.getgrgid(os.getegid()).gr_name
+    server = ControlServer(str(tmp_path / "control.sock"), 0o660, own, lambda line: line)
+    try:
+        assert (tmp_path / "control.sock").stat().st_gid == os.getegid()
+    finally:
+        server.close()
