@@ -259,9 +259,11 @@ def report(runs: list[Run], cache_kb: int, python: str) -> str:
 
 
 def checkout_of(python: str) -> Path:
-    """The checkout a venv's python belongs to (<checkout>/.venv/bin/python), else this one."""
+    """The working directory for a venv's python: its checkout (<checkout>/.venv/bin/python),
+    or / for an installed release (tools/install's venv), so that `-m kneectl` imports the
+    venv's own copy."""
     cwd = Path(python).parent.parent.parent
-    return cwd if (cwd / "kneectl").is_dir() else ROOT
+    return cwd if (cwd / "kneectl").is_dir() else Path("/")
 
 
 def main() -> int:

@@ -129,6 +129,16 @@ class Daemon:
             self.loop = ControlLoop(cfg, sock)
             compile_s = self.loop.compile()
             self.log.info("control cycle compiled", seconds=round(compile_s, 3))
+            # LLVM has linked the cycle and has nothing more to do: its ~70 MB of code need
+            # not stay locked in this process; dropped before the cycle runs, so that the
+            # work takes no CPU from it (docs/deployment.md, "Footprint")
+            native.release_library("libllvmlite.so")
+            # the start-up's objects (numba's registries above all; `kneectl run` turned the
+            # collector off for the start-up) scanned once, here, and frozen: before the cycle
+            # runs, not on the CPU it shares with the bus in its first cycles
+            gc.collect()
+            gc.freeze()
+            gc.enable()
             self.telemetry = TelemetryWriter(self.loop, telemetry_path(self.telemetry_dir))
             self.telemetry.start()
             self.loop.start()
@@ -151,10 +161,6 @@ class Daemon:
                 network.disconnect()  # the cycle owns the bus from here on
         gc.collect()
         gc.freeze()  # start-up's objects never need scanning again
-        gc.enable()  # `kneectl run` turned it off for the start-up
-        # LLVM linked the cycle and has nothing more to do: its ~70 MB of code need not stay
-        # locked in this process (docs/deployment.md, "Footprint")
-        native.release_library("libllvmlite.so")
         self.notifier.ready()
 
     def _open_control_socket(self) -> ControlServer:
