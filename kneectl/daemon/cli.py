@@ -92,8 +92,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     # start-up makes a few hundred thousand objects that live as long as the process (numba's
     # registries, above all): collecting them on the way costs ~0.2 s of the start-up
-    # (docs/deployment.md). Daemon.start collects once, freezes them and turns it back on
-    # before the cycle starts.
+    # (docs/deployment.md). Daemon.start freezes them and turns it back on before the cycle
+    # starts.
     gc.disable()
     from kneectl.bus.spec import BusSpecError
     from kneectl.config import load_config

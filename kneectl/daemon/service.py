@@ -134,9 +134,10 @@ class Daemon:
             # work takes no CPU from it (docs/deployment.md, "Footprint")
             native.release_library("libllvmlite.so")
             # the start-up's objects (numba's registries above all; `kneectl run` turned the
-            # collector off for the start-up) scanned once, here, and frozen: before the cycle
-            # runs, not on the CPU it shares with the bus in its first cycles
-            gc.collect()
+            # collector off for the start-up) frozen unscanned and the collector back on:
+            # a collection here took 61 ms and found 1345 unreachable objects of 171 000
+            # (docs/deployment.md), which stay; nothing runs on the CPU of the cycle's first
+            # cycles but the cycle
             gc.freeze()
             gc.enable()
             self.telemetry = TelemetryWriter(self.loop, telemetry_path(self.telemetry_dir))
