@@ -20,7 +20,6 @@ import numpy as np
 from kneectl.bus import native
 from kneectl.bus.spec import BusSpec
 from kneectl.config import load_config
-from kneectl.daemon import layout as L
 from kneectl.daemon.engine import ControlLoop
 
 PAGE = 4096
@@ -81,11 +80,11 @@ def main() -> int:
     loop.start()
     try:
         time.sleep(0.3)
-        cycles = int(loop.snapshot()[L.ST_CYCLES])
+        cycles = int(loop.snapshot()["cycle"]["cycles"])
         arrays = {
             "status": loop.status,  # written every cycle
-            "telemetry ring": loop.ring,  # one row a cycle, the first pass still ahead
-            "events": loop.events,
+            "telemetry ring": loop.telemetry.rows,  # a row a cycle, the first pass ahead
+            "events": loop.events.rows,
             "mailbox": loop.mailbox,
         }
         report = {
