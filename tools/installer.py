@@ -370,7 +370,7 @@ def passwd_ids(passwd: Path) -> tuple[int, int]:
 def warm_cache(at: Layout, release: Path) -> None:
     owned_dir(at, CACHE, 0o750)
     owned_dir(at, NUMBA_CACHE, 0o750)
-    say(f"warming the numba cache for this CPU in {NUMBA_CACHE} as {USER} (a compile: ~20 s)")
+    say(f"warming the numba cache for this CPU in {NUMBA_CACHE} as {USER} (a compile: 15 s+)")
     proc = subprocess.run(
         [
             "runuser",
