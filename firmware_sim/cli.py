@@ -3,13 +3,16 @@
 Everything that can be wrong with the arguments or the config is found before the bus is
 opened: one line on stderr, exit status 2. A bus that cannot be opened: one line, exit 1.
 SIGTERM or SIGINT: the loop ends, the bus is closed, exit 0.
+
+The cycle runs under SCHED_FIFO (priority 50) by default, as a drive's firmware is never
+delayed by the host's load; where that is not permitted it runs under normal scheduling,
+with a warning. ``--rt-priority 0`` asks for normal scheduling.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
-import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -17,10 +20,8 @@ from pathlib import Path
 from types import FrameType
 from typing import NoReturn
 
-import can
-
 from firmware_sim import __version__
-from firmware_sim.bus import BusSpecError, open_bus, parse_bus_spec
+from firmware_sim.bus import BusSpecError, parse_bus_spec
 from firmware_sim.faults import FAULTS, Injection, InjectionError, parse_injection
 from firmware_sim.monitor import Monitor
 from firmware_sim.objects import SdoAbort
@@ -32,6 +33,8 @@ EXIT_OK = 0
 EXIT_RUNTIME = 1
 EXIT_USAGE = 2
 PROG = "firmware-sim"
+DEFAULT_RT_PRIORITY = 50  # below the daemon's cycle (daemon.realtime_priority 80) on one host
+CYCLE_INTERFACES = ("socketcan", "udp_multicast")  # what kneectl.bus.native opens
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -74,11 +77,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inject", action="append", default=[], metavar="NAME[=VALUE][@SECONDS]",
                    help="inject a fault at start-up or SECONDS after it (repeatable)")
     p.add_argument("--seed", type=int, default=1, help="seed of the sensor noise (default 1)")
-    p.add_argument("--rt-priority", type=_rt_priority, default=0, metavar="N",
-                   help="run under SCHED_FIFO at priority N (1-99), as a drive's firmware "
-                   "is never delayed by the host's load; 0 (default): normal scheduling")
+    p.add_argument("--rt-priority", type=_rt_priority, default=DEFAULT_RT_PRIORITY, metavar="N",
+                   help="the cycle under SCHED_FIFO at priority N (1-99), as a drive's "
+                   "firmware is never delayed by the host's load; where not permitted, normal "
+                   "scheduling with a warning; 0: normal scheduling "
+                   f"(default {DEFAULT_RT_PRIORITY})")
+    p.add_argument("--no-wire-time", action="store_true",
+                   help="frames leave at once instead of after their bit time at bus.bitrate "
+                   "(the CAN wire model, on by default: docs/firmware_sim.md)")
     p.add_argument("--monitor", action="store_true",
-                   help="a live status line on stderr (NMT and 402 state, angle, torque, SYNC)")
+                   help="a live status line on stderr (NMT and 402 state, angle, torque, SYNC, "
+                   "bus load)")
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     return p
 
@@ -93,6 +102,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         spec = parse_bus_spec(args.bus or f"{cfg.bus.interface}:{cfg.bus.channel}")
     except BusSpecError as exc:
         return _usage(f"--bus: {exc}")
+    if spec.interface not in CYCLE_INTERFACES:
+        return _usage(f"--bus: the simulator runs on {' or '.join(CYCLE_INTERFACES)}, not "
+                      f"{spec.interface!r}")
     subject = args.subject or cfg.plant.subject
     if subject != "none" and subject not in cfg.plant.subjects:
         return _usage(f"--subject: {subject!r} is not in plant.subjects of the config")
@@ -103,13 +115,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _usage(f"--inject: {exc}")
 
     from firmware_sim.runtime import Simulator  # numba and the EDS: after the cheap checks
+    from kneectl.bus.native import lock_memory, open_bus_socket
 
     monitor = Monitor(sys.stderr, cfg.simulator.monitor_period_s) if args.monitor else None
-    sim = Simulator(cfg, subject, seed=args.seed, monitor=monitor)
+    sim = Simulator(cfg, subject, seed=args.seed, monitor=monitor,
+                    wire_time=not args.no_wire_time)
     try:
         sim.schedule(injections)
     except SdoAbort as exc:
         return _usage(f"--inject: {exc}")
+    sim.compile()  # before the bus: a cold numba cache takes a while
 
     stop: list[int] = []
 
@@ -119,27 +134,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        bus = open_bus(spec)
-    except (can.CanError, OSError, ValueError, RuntimeError) as exc:
+        sock = open_bus_socket(spec)
+    except (OSError, ValueError) as exc:
         sys.stderr.write(f"{PROG}: cannot open bus {spec}: {exc}\n")
         return EXIT_RUNTIME
-    sim.attach(bus)
-    if args.rt_priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
-        except (OSError, AttributeError) as exc:
-            sys.stderr.write(f"{PROG}: warning: no SCHED_FIFO ({exc}); normal scheduling\n")
+    sim.attach(sock)
+    if args.rt_priority and lock_memory() != 0:
+        sys.stderr.write(f"{PROG}: warning: memory not locked (mlockall): page faults may "
+                         "delay the cycle\n")
     gc.collect()
-    gc.freeze()  # start-up objects out of the collector's way on the SYNC path
-    # No collector pauses at all while running: measured, with it on the simulator ran
-    # 250 collections in 13 s and the longest stopped the SYNC path for 25 ms (three
-    # missed SYNCs and a PDO-missing fault in the master). What the SYNC path allocates is
-    # freed by reference counting; tools/soak.py shows the memory stays flat without it.
-    gc.disable()
+    gc.freeze()  # start-up objects out of the collector's way
     try:
-        sim.run(lambda: bool(stop))
+        sim.boot()
+        sim.start(args.rt_priority)
+        for warning in sim.realtime.warnings:
+            sys.stderr.write(f"{PROG}: warning: {warning}\n")
+        sim.serve(lambda: bool(stop))
     finally:
-        bus.shutdown()
+        sim.stop()
+        sock.close()
+        sim.link.close()
         if monitor is not None:
             monitor.close()
     return EXIT_OK

@@ -15,18 +15,44 @@ Faults (0x603F, EMCY, CiA 402 / maxon error codes): over-current 0x2310, supply
 under-voltage 0x3220 (persists while the supply is low), lost master heartbeat 0x8130 (as
 0x6007 says, default: fault). The position counter is an incremental encoder: zero where the
 joint is when the drive starts or is reset (NMT reset node), as on the hardware.
+
+Everything the drive does runs in the compiled cycle (the jitted functions below, on the
+arrays of ``layout.py``); the Python side only refuses what the device refuses by SDO.
 """
 
 from __future__ import annotations
 
 import math
 
-from firmware_sim import faults as F
-from firmware_sim.cia402 import Cia402, Output, State
+from numba import njit
+
+from firmware_sim import cia402
+from firmware_sim.emcy import ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_GENERIC, emcy
 from firmware_sim.frames import STATE_OPERATIONAL, STATE_PRE_OPERATIONAL, heartbeat_consumer_entry
-from firmware_sim.node import ERROR_REGISTER_COMMUNICATION, Node
-from firmware_sim.objects import ABORT_VALUE_RANGE, Key, SdoAbort, Value
-from firmware_sim.physics import Leg
+from firmware_sim.layout import (
+    DRIVE,
+    O_ABORT_CONNECTION,
+    O_CONTROLWORD,
+    O_DISTURBANCE_NM,
+    O_ERROR_CODE,
+    O_FAULT_REACTION_OPTION,
+    O_MAX_TORQUE,
+    O_MODE,
+    O_MODE_DISPLAY,
+    O_OVER_CURRENT,
+    O_POSITION,
+    O_PROFILE_DECELERATION,
+    O_QUICK_STOP_DECELERATION,
+    O_QUICK_STOP_OPTION,
+    O_RATED_TORQUE,
+    O_STATUSWORD,
+    O_TARGET_TORQUE,
+    O_TORQUE,
+    O_UNDER_VOLTAGE,
+    O_VELOCITY,
+    SimArrays,
+)
+from firmware_sim.objects import ABORT_VALUE_RANGE, Key, ObjectStore, SdoAbort, Value
 from firmware_sim.units import (
     I32_MAX,
     clamp,
@@ -37,6 +63,7 @@ from firmware_sim.units import (
     wrap_i32,
 )
 from kneectl.config import Config
+from kneectl.plant import K_INERTIA
 
 __all__ = [
     "EMCY_HEARTBEAT",
@@ -54,11 +81,11 @@ EMCY_UNDER_VOLTAGE = 0x3220  # maxon: under-voltage error (DC link)
 EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard or heartbeat error
 EMCY_NO_ERROR = 0x0000
 
-REGISTER_GENERIC = 0x01
+REGISTER_GENERIC = ERROR_REGISTER_GENERIC
 REGISTER_CURRENT = 0x02
 REGISTER_VOLTAGE = 0x04
 
-STANDSTILL_JOINT_DPS = 2.0  # below this the braking states count as stopped
+STANDSTILL_JOINT_RAD_S = math.radians(2.0)  # below this the braking states count as stopped
 BRAKE_TIME_CONSTANT_S = 0.02  # the braking loop: τ = -J v / T, limited by the deceleration
 
 ABORT_CONNECTION_NONE = 0
@@ -80,168 +107,183 @@ def drive_boot_values(cfg: Config) -> dict[Key, Value]:
 
 
 class Drive:
-    def __init__(self, cfg: Config, node: Node, leg: Leg) -> None:
-        self.gear_ratio = cfg.drive.gear_ratio
-        self.gear_efficiency = cfg.drive.gear_efficiency
-        self.counts_per_turn = cfg.drive.encoder_counts_per_turn
-        self.master_node_id = cfg.bus.master_node_id
-        self.node = node
-        self.store = node.store
-        self.leg = leg
-        self.machine = Cia402()
-        self.encoder_zero_rad = leg.angle_rad
-        self.torque_permille = 0  # the motor's torque now (0x6077)
-        self.internal_limit = False
-        self.sync_lost = False
-        self.persistent_faults: set[int] = set()  # causes that are still there (under-voltage)
-        store = self.store
-        store.bind_live((0x6041, 0), self.statusword)
-        store.bind_live((0x6061, 0), lambda: store.values[(0x6060, 0)])
-        store.bind_live((0x6064, 0), self.position_counts)
-        store.bind_live((0x606C, 0), self.velocity_rpm)
-        store.bind_live((0x6077, 0), lambda: self.torque_permille)
-        store.bind_live((0x603F, 0), lambda: self.machine.error_code)
-        store.on_write(0x6040, self._on_controlword)
+    """The drive's rules on SDO writes (what the compiled cycle does is below)."""
+
+    def __init__(self, cfg: Config, store: ObjectStore, arrays: SimArrays) -> None:
+        d = arrays.drive[0]
+        d["gear_ratio"] = cfg.drive.gear_ratio
+        d["gear_efficiency"] = cfg.drive.gear_efficiency
+        d["counts_per_turn"] = cfg.drive.encoder_counts_per_turn
+        d["master_node_id"] = cfg.bus.master_node_id
+        arrays.obj_min[DRIVE, O_MODE] = arrays.obj_max[DRIVE, O_MODE] = MODE_CST  # RPDO writes
         store.on_write(0x6060, self._on_mode)
-        store.on_write(F.FAULT_INDEX, self._on_fault_injection)
-        node.app = self
-
-    # --- live objects ----------------------------------------------------------------------
-
-    def statusword(self) -> int:
-        return self.machine.statusword(
-            voltage_enabled=EMCY_UNDER_VOLTAGE not in self.persistent_faults,
-            internal_limit=self.internal_limit,
-        )
-
-    def position_counts(self) -> int:
-        angle = self.leg.angle_rad - self.encoder_zero_rad
-        return wrap_i32(joint_angle_to_counts(angle, self.counts_per_turn, self.gear_ratio))
-
-    def velocity_rpm(self) -> int:
-        return joint_velocity_to_motor_rpm(self.leg.velocity_rad_s, self.gear_ratio)
-
-    # --- writes ----------------------------------------------------------------------------
-
-    def _on_controlword(self, key: Key, value: Value) -> None:
-        assert isinstance(value, int)
-        before = self.machine.state
-        self.machine.controlword(
-            value, self._option(0x605A), fault_persists=bool(self.persistent_faults)
-        )
-        if before is State.FAULT and self.machine.state is not State.FAULT:
-            self.node.emcy(EMCY_NO_ERROR, 0)  # fault reset: error cleared
 
     def _on_mode(self, key: Key, value: Value) -> None:
         if value != MODE_CST:
             raise SdoAbort(ABORT_VALUE_RANGE, f"mode {value!r} not supported (only 10, CST)")
 
-    def _on_fault_injection(self, key: Key, value: Value) -> None:
-        sub = key[1]
-        if sub == F.SUB_OVER_CURRENT and value:
-            self.fault(EMCY_OVER_CURRENT, REGISTER_GENERIC | REGISTER_CURRENT)
-        elif sub == F.SUB_UNDER_VOLTAGE:
-            if value:
-                self.persistent_faults.add(EMCY_UNDER_VOLTAGE)
-                self.fault(EMCY_UNDER_VOLTAGE, REGISTER_GENERIC | REGISTER_VOLTAGE)
-            else:
-                self.persistent_faults.discard(EMCY_UNDER_VOLTAGE)
-        elif sub == F.SUB_DISTURBANCE_NM:
-            assert isinstance(value, int | float)
-            self.leg.disturbance_nm = float(value)
 
-    def _option(self, index: int) -> int:
-        return self.store.get_int((index, 0))
+# --- the compiled drive --------------------------------------------------------------------
 
-    # --- faults ----------------------------------------------------------------------------
 
-    def fault(self, error_code: int, error_register: int) -> None:
-        if self.machine.fault(error_code):
-            self.node.emcy(error_code, error_register)
+@njit(cache=True, nogil=True)
+def fault(
+    a: SimArrays, error_code: int, error_register: int, now_ns: int
+) -> None:  # pragma: no cover - jitted
+    if cia402.fault(a.machine, error_code):
+        emcy(a, DRIVE, error_code, error_register, now_ns)
 
-    # --- Application (called by the node) --------------------------------------------------
 
-    def reset_application(self, now: float) -> None:
-        self.machine = Cia402()
-        self.machine.power_up()
-        self.encoder_zero_rad = self.leg.angle_rad
-        self.torque_permille = 0
-        self.internal_limit = False
-        self.leg.motor_torque_nm = 0.0
-
-    def heartbeat_lost(self, node_id: int, now: float) -> None:
-        if node_id != self.master_node_id:
-            self.node.emcy(EMCY_HEARTBEAT, REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION)
-            return
-        option = self._option(0x6007)
-        if option == ABORT_CONNECTION_FAULT:
-            self.fault(EMCY_HEARTBEAT, REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION)
-            self.control(now)  # the torque goes now, not at the next tick
-            return
-        self.node.emcy(EMCY_HEARTBEAT, REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION)
-        if option == ABORT_CONNECTION_DISABLE_VOLTAGE:
-            self.machine.disable_voltage()
-        elif option == ABORT_CONNECTION_QUICK_STOP:
-            self.machine.quick_stop(self._option(0x605A))
-        self.control(now)
-
-    def nmt_changed(self, old: int, new: int, now: float) -> None:
-        if old == STATE_OPERATIONAL and self.machine.output is Output.COMMAND:
-            # RPDOs stop being processed: do not hold the last torque; stop as commanded
-            self.machine.quick_stop(self._option(0x605A))
-        if new == STATE_PRE_OPERATIONAL and EMCY_UNDER_VOLTAGE in self.persistent_faults:
-            self.fault(EMCY_UNDER_VOLTAGE, REGISTER_GENERIC | REGISTER_VOLTAGE)
-
-    # --- the control tick ------------------------------------------------------------------
-
-    def set_sync_lost(self, lost: bool) -> None:
-        if lost and not self.sync_lost:
-            self.store.set((0x6071, 0), 0)  # the master is gone: its last command too
-        self.sync_lost = lost
-
-    def control(self, now: float) -> None:
-        """Update the state machine's automatic transitions and the motor torque; called at
-        every SYNC (after the RPDOs took effect) and on the idle timer."""
-        velocity = self.leg.velocity_rad_s
-        machine = self.machine
-        machine.tick(
-            standstill=abs(math.degrees(velocity)) < STANDSTILL_JOINT_DPS,
-            quick_stop_option=self._option(0x605A),
-            fault_reaction_option=self._option(0x605E),
+@njit(cache=True, nogil=True)
+def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pragma: no cover
+    """What a written object does (by SDO or RPDO; the value is stored already)."""
+    d = a.drive[0]
+    if slot == O_CONTROLWORD:
+        before = a.machine[0].state
+        cia402.controlword(
+            a.machine, int(value), int(a.obj[DRIVE, O_QUICK_STOP_OPTION]), d.under_voltage != 0
         )
-        output = machine.output
-        limit = self._option(0x6072)
-        permille = 0
-        limited = False
-        if output is Output.COMMAND:
-            target = 0 if self.sync_lost else self.store.get_int((0x6071, 0))
-            permille = clamp(target, -limit, limit)
-            limited = permille != target
-        elif output is Output.QUICK_STOP:
-            option = self._option(0x605A)
-            decel_index = 0x6084 if option in (1, 5) else 0x6085 if option in (2, 6) else None
-            permille = self._braking_permille(velocity, limit, decel_index)
-        elif output is Output.FAULT_REACTION:
-            option = self._option(0x605E)
-            if option:
-                decel = 0x6084 if option == 1 else 0x6085
-                permille = self._braking_permille(velocity, limit, decel)
-        self.torque_permille = permille
-        self.internal_limit = limited
-        self.leg.motor_torque_nm = joint_torque_nm(
-            permille, self._option(0x6076), self.gear_ratio, self.gear_efficiency
-        )
+        if before == cia402.FAULT and a.machine[0].state != cia402.FAULT:
+            emcy(a, DRIVE, EMCY_NO_ERROR, 0, now_ns)  # fault reset: error cleared
+    elif slot == O_OVER_CURRENT:
+        if value:
+            fault(a, EMCY_OVER_CURRENT, REGISTER_GENERIC | REGISTER_CURRENT, now_ns)
+    elif slot == O_UNDER_VOLTAGE:
+        if value:
+            d.under_voltage = 1
+            fault(a, EMCY_UNDER_VOLTAGE, REGISTER_GENERIC | REGISTER_VOLTAGE, now_ns)
+        else:
+            d.under_voltage = 0
+    elif slot == O_DISTURBANCE_NM:
+        a.leg[0].disturbance_nm = value
 
-    def _braking_permille(self, velocity_rad_s: float, limit: int, decel_index: int | None) -> int:
-        """τ = -J v / T, limited by J × deceleration (or by 0x6072 for the current limit)."""
-        per_permille_nm = joint_torque_nm(
-            1, self._option(0x6076), self.gear_ratio, self.gear_efficiency
+
+@njit(cache=True, nogil=True)
+def reset_application(a: SimArrays) -> None:  # pragma: no cover - jitted
+    d = a.drive[0]
+    cia402.power_up(a.machine)
+    d.encoder_zero_rad = a.leg_state[0]
+    d.torque_permille = 0
+    d.internal_limit = 0
+    a.leg[0].motor_torque_nm = 0.0
+
+
+@njit(cache=True, nogil=True)
+def heartbeat_lost(a: SimArrays, node_id: int, now_ns: int) -> None:  # pragma: no cover
+    register = REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION
+    if node_id != a.drive[0].master_node_id:
+        emcy(a, DRIVE, EMCY_HEARTBEAT, register, now_ns)
+        return
+    option = int(a.obj[DRIVE, O_ABORT_CONNECTION])
+    if option == ABORT_CONNECTION_FAULT:
+        fault(a, EMCY_HEARTBEAT, register, now_ns)
+        control(a, now_ns)  # the torque goes now, not at the next tick
+        return
+    emcy(a, DRIVE, EMCY_HEARTBEAT, register, now_ns)
+    if option == ABORT_CONNECTION_DISABLE_VOLTAGE:
+        cia402.disable_voltage(a.machine)
+    elif option == ABORT_CONNECTION_QUICK_STOP:
+        cia402.quick_stop(a.machine, int(a.obj[DRIVE, O_QUICK_STOP_OPTION]))
+    control(a, now_ns)
+
+
+@njit(cache=True, nogil=True)
+def nmt_changed(a: SimArrays, old: int, new: int, now_ns: int) -> None:  # pragma: no cover
+    if old == STATE_OPERATIONAL and cia402.output(a.machine) == cia402.OUT_COMMAND:
+        # RPDOs stop being processed: do not hold the last torque; stop as commanded
+        cia402.quick_stop(a.machine, int(a.obj[DRIVE, O_QUICK_STOP_OPTION]))
+    if new == STATE_PRE_OPERATIONAL and a.drive[0].under_voltage:
+        fault(a, EMCY_UNDER_VOLTAGE, REGISTER_GENERIC | REGISTER_VOLTAGE, now_ns)
+
+
+@njit(cache=True, nogil=True)
+def set_sync_lost(a: SimArrays, lost: bool) -> None:  # pragma: no cover - jitted
+    d = a.drive[0]
+    if lost and not d.sync_lost:
+        a.obj[DRIVE, O_TARGET_TORQUE] = 0.0  # the master is gone: its last command too
+    d.sync_lost = 1 if lost else 0
+
+
+@njit(cache=True, nogil=True)
+def _joint_nm_per_permille(a: SimArrays) -> float:  # pragma: no cover - jitted
+    d = a.drive[0]
+    rated = a.obj[DRIVE, O_RATED_TORQUE]
+    return float(joint_torque_nm(1.0, rated, d.gear_ratio, d.gear_efficiency))
+
+
+@njit(cache=True, nogil=True)
+def _braking_permille(
+    a: SimArrays, velocity_rad_s: float, limit: int, decel_slot: int
+) -> int:  # pragma: no cover - jitted
+    """τ = -J v / T, limited by J × deceleration (or by 0x6072 for the current limit:
+    ``decel_slot`` -1)."""
+    per_permille_nm = _joint_nm_per_permille(a)
+    inertia = a.plant[K_INERTIA]
+    torque_nm = -inertia * velocity_rad_s / BRAKE_TIME_CONSTANT_S
+    if decel_slot >= 0:
+        decel = motor_rpm_to_joint_velocity_rad_s(a.obj[DRIVE, decel_slot], a.drive[0].gear_ratio)
+        cap_nm = inertia * decel
+        torque_nm = max(-cap_nm, min(cap_nm, torque_nm))
+    permille = round(torque_nm / per_permille_nm) if per_permille_nm > 0 else 0
+    bound = min(limit, I32_MAX)
+    return int(clamp(permille, -bound, bound))
+
+
+@njit(cache=True, nogil=True)
+def control(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
+    """The state machine's automatic transitions and the motor torque; at every SYNC (after
+    the RPDOs took effect) and on the idle tick."""
+    d = a.drive[0]
+    obj = a.obj
+    velocity = a.leg_state[1]
+    cia402.tick(
+        a.machine,
+        abs(velocity) < STANDSTILL_JOINT_RAD_S,
+        int(obj[DRIVE, O_QUICK_STOP_OPTION]),
+        int(obj[DRIVE, O_FAULT_REACTION_OPTION]),
+    )
+    out = cia402.output(a.machine)
+    limit = int(obj[DRIVE, O_MAX_TORQUE])
+    permille = 0
+    limited = False
+    if out == cia402.OUT_COMMAND:
+        target = 0 if d.sync_lost else int(obj[DRIVE, O_TARGET_TORQUE])
+        permille = int(clamp(target, -limit, limit))
+        limited = permille != target
+    elif out == cia402.OUT_QUICK_STOP:
+        option = int(obj[DRIVE, O_QUICK_STOP_OPTION])
+        decel = (
+            O_PROFILE_DECELERATION
+            if option == 1 or option == 5
+            else O_QUICK_STOP_DECELERATION
+            if option == 2 or option == 6
+            else -1
         )
-        inertia = self.leg.inertia_kgm2
-        torque_nm = -inertia * velocity_rad_s / BRAKE_TIME_CONSTANT_S
-        if decel_index is not None:
-            decel = motor_rpm_to_joint_velocity_rad_s(self._option(decel_index), self.gear_ratio)
-            cap_nm = inertia * decel
-            torque_nm = max(-cap_nm, min(cap_nm, torque_nm))
-        permille = round(torque_nm / per_permille_nm) if per_permille_nm > 0 else 0
-        return clamp(permille, -min(limit, I32_MAX), min(limit, I32_MAX))
+        permille = _braking_permille(a, velocity, limit, decel)
+    elif out == cia402.OUT_FAULT_REACTION:
+        option = int(obj[DRIVE, O_FAULT_REACTION_OPTION])
+        if option:
+            decel = O_PROFILE_DECELERATION if option == 1 else O_QUICK_STOP_DECELERATION
+            permille = _braking_permille(a, velocity, limit, decel)
+    d.torque_permille = permille
+    d.internal_limit = 1 if limited else 0
+    a.leg[0].motor_torque_nm = joint_torque_nm(
+        float(permille), a.obj[DRIVE, O_RATED_TORQUE], d.gear_ratio, d.gear_efficiency
+    )
+
+
+@njit(cache=True, nogil=True)
+def refresh(a: SimArrays) -> None:  # pragma: no cover - jitted
+    """The live objects from the drive's state and the leg's."""
+    d = a.drive[0]
+    obj = a.obj
+    obj[DRIVE, O_STATUSWORD] = cia402.statusword(
+        a.machine, d.under_voltage == 0, d.internal_limit != 0
+    )
+    obj[DRIVE, O_MODE_DISPLAY] = obj[DRIVE, O_MODE]
+    angle = a.leg_state[0] - d.encoder_zero_rad
+    obj[DRIVE, O_POSITION] = wrap_i32(joint_angle_to_counts(angle, d.counts_per_turn, d.gear_ratio))
+    obj[DRIVE, O_VELOCITY] = joint_velocity_to_motor_rpm(a.leg_state[1], d.gear_ratio)
+    obj[DRIVE, O_TORQUE] = d.torque_permille
+    obj[DRIVE, O_ERROR_CODE] = a.machine[0].error_code
+

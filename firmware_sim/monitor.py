@@ -1,7 +1,8 @@
 """``firmware-sim --monitor``: one status line on stderr for a person watching a run.
 
-The line is written from the simulator's own timer (default 5 Hz), one ``write`` of under
-200 bytes per refresh, so it costs the SYNC path nothing but that write. On a terminal the
+The line is written from the Python side's timer (default 5 Hz), one ``write`` of under
+200 bytes per refresh, from the cycle's counters (SYNCs, the bus time of the frames heard
+and sent): the cycle itself does nothing for it. On a terminal the
 line is redrawn in place; into a file or pipe each refresh is a line of its own.
 """
 
@@ -25,6 +26,8 @@ class Snapshot:
     torque_permille: int
     sync_hz: float
     sync_lost: bool
+    bus_load: float  # fraction of the time the bus carried a frame (wire.py's bit times)
+    wire_model: bool
     faults: tuple[str, ...]
 
 
@@ -32,10 +35,11 @@ def format_line(s: Snapshot) -> str:
     state = s.state_402 + (f" 0x{s.error_code:04X}" if s.error_code else "")
     sync = "SYNC lost" if s.sync_lost else f"SYNC {s.sync_hz:6.1f} Hz"
     faults = " inject " + ",".join(s.faults) if s.faults else ""
+    bus = f"bus {s.bus_load:4.0%}" + ("" if s.wire_model else " (no wire time)")
     return (
         f"t {s.time_s:7.1f} s | drive {s.drive_nmt} {state} | sensor {s.sensor_nmt} | "
         f"angle {s.angle_deg:7.2f}° | torque {s.torque_nm:6.2f} N·m ({s.torque_permille:+5d}‰) "
-        f"| {sync}{faults}"
+        f"| {sync} | {bus}{faults}"
     )
 
 

@@ -1,13 +1,16 @@
 """The object dictionary of one simulated node: what exists comes from the EDS (read by
 ``canopen.objectdictionary.import_od``), what it holds lives here.
 
-Three kinds of entries:
+Four kinds of entries:
 
 * stored values: start at the EDS default (or a boot value the simulator derives from the
-  config, as if the device had it in non-volatile memory) and change by SDO or RPDO;
-* live values: read through a getter bound by the application (statusword, position, ...);
-* write hooks: run before a value is stored; they apply it to the device and refuse what the
-  device refuses by raising :class:`SdoAbort` with the CiA 301 abort code.
+  config, as if the device had it in non-volatile memory) and change by SDO;
+* shared values: the objects the compiled cycle uses (firmware_sim/layout.py ``SLOT_KEYS``)
+  live in its arrays; reads go there, and every write (SDO, NMT reset) is handed on to
+  the cycle, which may change them too (an RPDO, a live value such as the statusword);
+* live values: read through a getter bound by the application;
+* write hooks: run before a value is stored; they refuse what the device refuses by raising
+  :class:`SdoAbort` with the CiA 301 abort code.
 
 The SDO server (``sdo_server.py``) and the PDO machinery (``pdo.py``) both go through here, so
 the access rules are written once.
@@ -46,6 +49,7 @@ __all__ = [
     "Key",
     "ObjectStore",
     "SdoAbort",
+    "SharedWriter",
     "Value",
     "bit_length",
     "decode",
@@ -77,6 +81,7 @@ Key = tuple[int, int]
 Value = int | float | str | bytes
 Getter = Callable[[], Value]
 Hook = Callable[[Key, Value], None]
+SharedWriter = Callable[[Value, bool], None]  # (value, from a reset)
 
 # struct formats of the fixed-size CANopen types
 _FORMATS: dict[int, str] = {
@@ -142,6 +147,7 @@ class ObjectStore:
             self.boot[key] = value
         self.values: dict[Key, Value] = dict(self.boot)
         self._getters: dict[Key, Getter] = {}
+        self._shared: dict[Key, SharedWriter] = {}
         self._hooks: dict[int, list[Hook]] = {}
         self._after: dict[int, list[Hook]] = {}
 
@@ -151,6 +157,13 @@ class ObjectStore:
         """Reads of ``key`` (SDO, TPDO) call ``getter`` instead of the stored value."""
         self.variable(*key)
         self._getters[key] = getter
+
+    def bind_shared(self, key: Key, read: Getter, write: SharedWriter) -> None:
+        """``key`` lives elsewhere (the cycle's arrays): reads call ``read``, and every value
+        stored (a write, or a reset to the boot value) is passed to ``write``, now too."""
+        self.bind_live(key, read)
+        self._shared[key] = write
+        write(self.values[key], True)
 
     def on_write(self, index: int, hook: Hook) -> None:
         """``hook(key, value)`` runs before a write to any sub-index of ``index`` is stored."""
@@ -203,6 +216,9 @@ class ObjectStore:
         for key, value in self.boot.items():
             if key[0] in wanted:
                 self.values[key] = value
+                shared = self._shared.get(key)
+                if shared is not None:
+                    shared(value, True)
 
     # --- access by the bus ---------------------------------------------------------------------
 
@@ -244,6 +260,9 @@ class ObjectStore:
         for hook in self._hooks.get(key[0], ()):
             hook(key, value)
         self.values[key] = value
+        shared = self._shared.get(key)
+        if shared is not None:
+            shared(value, False)
         for hook in self._after.get(key[0], ()):
             hook(key, value)
 

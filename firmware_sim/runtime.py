@@ -1,58 +1,90 @@
-"""The simulator process: two nodes, one leg, one bus, one thread.
+"""The simulator process: two nodes, one leg, one bus; a compiled cycle and a Python side.
 
-Everything runs in one loop on the main thread: ``bus.recv`` with a timeout up to the next
-timer (heartbeats, heartbeat consumer, SDO timeout, delayed TPDOs, the idle physics tick,
-the monitor), then whatever is due. One thread means no lock and no GIL hand-over on the
-SYNC path: a SYNC is read, the leg is integrated up to now, the TPDOs are packed and sent,
-and only then do the RPDOs received since the previous SYNC take effect and the drive
-computes the torque for the next period.
+The cyclic path (SYNC in, the leg to the SYNC's time, TPDOs out, RPDOs at the SYNC,
+heartbeats produced and watched, the SYNC-lost watch, the wire model) is one numba loop on
+a thread of its own with the GIL released (firmware_sim/cycle.py), SCHED_FIFO where
+permitted; it owns the bus socket (kneectl.bus.native, the daemon's) and every array of
+firmware_sim/layout.py. The acyclic part stays in Python, on the main thread: NMT, the SDO
+server, the object dictionaries from the EDS files, the CiA 301 rules on parameters, fault
+injection, the monitor.
 
-A SYNC with another SYNC already queued behind it is stale: the process fell behind the
-bus (short of CPU, or stopped by the machine), and answering it now would hand the master
-an old SYNC's TPDOs as this one's and apply its torque periods late, every period until
-the queue drains (measured in a soak: 27-39 periods behind for half a second, that much
-actuation delay in the loop, and the controller lost the trajectory). A real
-drive answers every SYNC within its cycle or not at all; so the simulator, on reading a
-SYNC, reads what is queued behind it, and answers only the newest SYNC, dispatching every
-other frame in order (``stale_syncs`` counts the skipped ones). The master sees missing
-PDOs for the skipped periods, which its safety checks judge.
+Why one socket, the cycle's, and rings to Python rather than a socket of Python's own: on
+udp_multicast every socket hears every frame, so a Python socket would wake the interpreter
+for the five frames of every millisecond (and its own) to find the few it handles; the wire
+model needs one place that every frame sent passes through, in order; and the same code
+runs on SocketCAN. So the cycle hands the frames it does not handle (NMT, SDO requests) to
+Python through a ring and an eventfd, and Python's frames (SDO answers, boot-up) come back
+through another ring to go on the wire like any other.
 
-On udp_multicast a bus receives its own frames: the loop drops every frame whose COB-ID
-one of its nodes transmits, and delivers its own frames to its other node itself (as a real
-bus would: node 1 hears node 2), so a node never reacts to its own frames.
+Python changes what the cycle uses only through the mailbox (:class:`CycleLink`): it writes
+a request, wakes the cycle, and waits for the answer, which comes within a pass of the loop
+(microseconds: it wakes on the eventfd). Before the thread runs (start-up) and in the
+in-process tests (:meth:`Simulator.step`) the same requests run directly in this thread.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-import random
+import os
+import select
+import struct
+import threading
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
 
-import can
+import numba
+import numpy as np
 from canopen.objectdictionary import ObjectDictionary, import_od
 
-from firmware_sim.cia402 import State
+from firmware_sim import cia402
+from firmware_sim.cycle import COMMAND_TABLES, execute, run_cycle, seed_noise
 from firmware_sim.drive import Drive, drive_boot_values
 from firmware_sim.faults import FAULT_INDEX, Injection
+from firmware_sim.layout import (
+    DRIVE,
+    EV_A,
+    EV_ERROR_HISTORY,
+    EV_KIND,
+    EV_NODE,
+    RING_ROWS,
+    ROUTE_HEARTBEAT,
+    ROUTE_OWN,
+    ROUTE_PYTHON,
+    ROUTE_RPDO,
+    ROUTE_SYNC,
+    RX_COB,
+    RX_DATA,
+    RX_DLC,
+    SENSOR,
+    SLOT_KEYS,
+    TX_COB,
+    TX_DATA,
+    TX_DLC,
+    TX_NODE,
+    SimArrays,
+    new_arrays,
+)
 from firmware_sim.monitor import Monitor, Snapshot
 from firmware_sim.node import Node, nmt_state_name
 from firmware_sim.objects import ObjectStore
-from firmware_sim.physics import Leg
+from firmware_sim.physics import init_leg
 from firmware_sim.sensor import AngleSensor, sensor_boot_values
-from firmware_sim.wire import FrameWriter
+from kneectl.bus import native
 from kneectl.config import Config
 
-__all__ = ["DRIVE_EDS", "MAX_WAIT_S", "SENSOR_EDS", "Simulator", "load_od"]
+__all__ = ["DRIVE_EDS", "SENSOR_EDS", "CycleLink", "RealtimeSetup", "Simulator", "load_od"]
 
-MAX_WAIT_S = 0.05  # longest blocking wait: how soon a stop request is seen
-CATCH_UP_MAX_FRAMES = 256  # most frames read behind a SYNC at once (udp's queue holds ~256)
+MAX_WAIT_S = 0.05  # longest wait of the Python side: how soon a stop request is seen
+COMMAND_TIMEOUT_S = 2.0  # the cycle answers within a pass; this long means it is gone
+STOP_TIMEOUT_S = 5.0
 DRIVE_EDS = "epos4.eds"
 SENSOR_EDS = "angle_sensor.eds"
-
-Handler = Callable[[int, bytes, float], None]
+POLLIN = 0x0001
+SOCKADDR_BYTES = 32  # room for a sockaddr_in6
 
 
 def eds_path(name: str) -> Path:
@@ -63,6 +95,84 @@ def load_od(name: str, node_id: int) -> ObjectDictionary:
     return import_od(str(eds_path(name)), node_id)
 
 
+class CycleGoneError(RuntimeError):
+    """The cycle's thread did not answer the mailbox (it ended)."""
+
+
+class CycleLink:
+    """The mailbox and the transmit ring, from the Python side."""
+
+    def __init__(self, arrays: SimArrays) -> None:
+        self.arrays = arrays
+        self.threaded = False  # False: requests run in this thread (start-up, tests)
+        self.wake_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        self.notify_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)
+        self.alive: Callable[[], bool] = lambda: True
+        c = arrays.cycle[0]
+        c["wake_fd"] = self.wake_fd
+        c["notify_fd"] = self.notify_fd
+
+    def close(self) -> None:
+        os.close(self.wake_fd)
+        os.close(self.notify_fd)
+
+    def wake(self) -> None:
+        if self.threaded:
+            os.eventfd_write(self.wake_fd, 1)
+
+    def wait_notified(self, timeout_s: float) -> None:
+        """Until the cycle wrote the notify eventfd (a frame for Python, an answer)."""
+        if timeout_s > 0:
+            select.select([self.notify_fd], [], [], timeout_s)
+        with contextlib.suppress(BlockingIOError):
+            os.eventfd_read(self.notify_fd)
+
+    def command(
+        self, command: int, node: int, slot: int = 0, arg: int = 0, value: float = 0.0
+    ) -> int:
+        mb = self.arrays.mailbox[0]
+        mb["command"] = command
+        mb["node"] = node
+        mb["slot"] = slot
+        mb["arg"] = arg
+        mb["value"] = value
+        seq = int(mb["seq"]) + 1
+        mb["seq"] = seq  # last: the cycle takes the request when it sees this change
+        if not self.threaded:
+            mb["result"] = execute(self.arrays, native.monotonic_ns())
+            mb["ack"] = seq
+            return int(mb["result"])
+        self.wake()
+        deadline = time.monotonic() + COMMAND_TIMEOUT_S
+        while int(mb["ack"]) != seq:
+            if not self.alive() or time.monotonic() > deadline:
+                raise CycleGoneError("the simulator's cycle did not answer")
+            self.wait_notified(0.01)
+        return int(mb["result"])
+
+    def send(self, node: int, cob_id: int, data: bytes) -> None:
+        head = self.arrays.tx_head
+        if head[0] - head[1] >= RING_ROWS:
+            raise CycleGoneError("the simulator's cycle does not take frames")
+        row = self.arrays.tx_ring[head[0] % RING_ROWS]
+        row[TX_COB] = cob_id
+        row[TX_DLC] = len(data)
+        row[TX_DATA] = int.from_bytes(data.ljust(8, b"\0"), "little", signed=True)
+        row[TX_NODE] = node
+        head[0] += 1
+        self.wake()
+
+
+@dataclass
+class RealtimeSetup:
+    """What the cycle's thread got of what it asked for; warnings say what it did not."""
+
+    scheduler: str = "SCHED_OTHER"
+    timer_slack_ns: int | None = None
+    memory_locked: bool = False
+    warnings: list[str] = field(default_factory=list)
+
+
 class Simulator:
     def __init__(
         self,
@@ -71,48 +181,45 @@ class Simulator:
         *,
         seed: int = 1,
         monitor: Monitor | None = None,
-        clock: Callable[[], float] = time.monotonic,
+        wire_time: bool = True,
     ) -> None:
         self.cfg = cfg
-        self.clock = clock
-        self.bus: can.BusABC | None = None
-        self.writer: FrameWriter | None = None
         sim = cfg.simulator
-        self.idle_tick_s = sim.idle_tick_s
-        self.sync_lost_periods = sim.sync_lost_periods
-        now = clock()
-        self.leg = Leg(cfg, subject, sim.physics_step_s, sim.initial_angle_deg, now)
+        arrays = new_arrays(native.receive_buffer().size)
+        plant = init_leg(arrays.leg, arrays.leg_state, cfg, subject, native.monotonic_ns())
+        arrays = arrays._replace(plant=plant, send_addr=np.zeros(SOCKADDR_BYTES, np.uint8))
+        self.arrays = arrays
+        c = arrays.cycle[0]
+        c["fd"] = -1
+        c["seed"] = seed
+        c["idle_tick_ns"] = round(sim.idle_tick_s * 1e9)
+        c["sync_lost_periods"] = sim.sync_lost_periods
+        c["wire_model"] = 1 if wire_time else 0
+        c["bitrate"] = cfg.bus.bitrate
+        self.link = CycleLink(arrays)
         drive_store = ObjectStore(load_od(DRIVE_EDS, cfg.bus.drive_node_id), drive_boot_values(cfg))
         sensor_store = ObjectStore(
             load_od(SENSOR_EDS, cfg.bus.sensor_node_id), sensor_boot_values(cfg)
         )
-        self.drive_node = Node("drive", cfg.bus.drive_node_id, drive_store, self._sender("drive"))
-        self.sensor_node = Node(
-            "sensor", cfg.bus.sensor_node_id, sensor_store, self._sender("sensor")
-        )
+        self.drive_node = Node("drive", DRIVE, cfg.bus.drive_node_id, drive_store, self.link)
+        self.sensor_node = Node("sensor", SENSOR, cfg.bus.sensor_node_id, sensor_store, self.link)
         self.nodes = (self.drive_node, self.sensor_node)
-        self.drive = Drive(cfg, self.drive_node, self.leg)
-        self.sensor = AngleSensor(cfg, self.sensor_node, self.leg, random.Random(seed))
+        self.drive = Drive(cfg, drive_store, arrays)
+        self.sensor = AngleSensor(cfg, sensor_store, arrays)
         for node in self.nodes:
-            node.on_routes_changed = self._rebuild_routes
-        self._routes: dict[int, list[tuple[str, Handler]]] = {}
-        self._own_tx: frozenset[int] = frozenset()
-        self._sync_cobs: frozenset[int] = frozenset()
+            _limits(node, arrays)
+            node.on_routes_changed = self._rebuild_tables
+        self._rebuild_tables()
         self._injections: list[Injection] = []
         self._boot_injections: list[Injection] = []  # again after boot: one-shot triggers
-        self._started_s = now
-        self._last_tick_s = now
-        self._last_sync_s: float | None = None
-        self._sync_period_s: float | None = None
-        self.sync_count = 0
-        self.stale_syncs = 0
-        self.send_errors = 0
-        self.receive_errors = 0
+        self._started_s = time.monotonic()
         self.monitor = monitor
-        self._next_monitor_s = now
-        self._monitor_syncs = 0
-        self._monitor_since_s = now
-        self._rebuild_routes()
+        self._next_monitor_s = self._started_s
+        self._monitor_base = (self._started_s, 0, 0)  # time, SYNCs, bus ns at the last line
+        self._thread: threading.Thread | None = None
+        self.realtime = RealtimeSetup()
+        self.passes = 0
+        self.socket: native.BusSocket | None = None
 
     # --- set-up ----------------------------------------------------------------------------
 
@@ -136,175 +243,164 @@ class Simulator:
                 self._injections.append(injection)
         self._injections.sort(key=lambda i: i.delay_s)
 
-    def attach(self, bus: can.BusABC) -> None:
-        self.bus = bus
-        self.writer = FrameWriter(bus)
-
-    # --- the loop --------------------------------------------------------------------------
-
-    def run(self, should_stop: Callable[[], bool]) -> None:
-        bus = self.bus
-        if bus is None:
-            raise RuntimeError("attach a bus before run()")
-        now = self.clock()
-        self._started_s = now
-        self._last_tick_s = now
-        self.leg.time_s = now
-        for node in self.nodes:
-            node.boot(now)
-        for injection in self._boot_injections:
-            self.inject(injection)
-        deadline = self._deadline()
-        clock = self.clock
-        dispatch = self._dispatch
-        while not should_stop():
-            now = clock()
-            if now >= deadline:
-                self._service(now)
-                deadline = self._deadline()
-                continue
-            try:
-                msg = bus.recv(min(deadline - now, MAX_WAIT_S))
-            except can.CanOperationError:  # e.g. a datagram on the port that is no frame
-                self.receive_errors += 1
-                continue
-            if msg is None:
-                continue
-            if not self._is_sync(msg):
-                if dispatch(msg, clock()):
-                    deadline = self._deadline()
-                continue
-            batch = self._queued_behind(bus, msg)
-            newest_sync = max(i for i, m in enumerate(batch) if self._is_sync(m))
-            for i, m in enumerate(batch):
-                if i < newest_sync and self._is_sync(m):
-                    self.stale_syncs += 1
-                elif dispatch(m, clock()):
-                    deadline = self._deadline()
-
-    def _is_sync(self, msg: can.Message) -> bool:
-        return (
-            msg.arbitration_id in self._sync_cobs
-            and not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+    def attach(self, sock: native.BusSocket) -> None:
+        """The cycle's socket (kneectl.bus.native.open_bus_socket, or a socket pair in the
+        in-process tests)."""
+        self.socket = sock
+        a = self.arrays
+        c = a.cycle[0]
+        c["fd"] = sock.fd
+        c["wire"] = sock.wire
+        c["addr_len"] = sock.addr_len
+        a.send_addr[: sock.addr_len] = sock.addr
+        a.pollfds[:] = np.frombuffer(
+            struct.pack("=ihhihh", sock.fd, POLLIN, 0, self.link.wake_fd, POLLIN, 0), np.uint8
         )
 
-    def _queued_behind(self, bus: can.BusABC, first: can.Message) -> list[can.Message]:
-        """``first`` and the frames already queued behind it (read without waiting)."""
-        batch = [first]
-        for _ in range(CATCH_UP_MAX_FRAMES):
-            try:
-                msg = bus.recv(0.0)
-            except can.CanOperationError:
-                self.receive_errors += 1
-                continue
-            if msg is None:
-                break
-            batch.append(msg)
-        return batch
+    def compile(self) -> float:
+        """Compile (or load from numba's cache) the cycle for these arrays; seconds."""
+        t0 = time.perf_counter()
+        run_cycle.compile((numba.typeof(self.arrays),))  # type: ignore[no-untyped-call]
+        return time.perf_counter() - t0
 
-    def _dispatch(self, msg: can.Message, now: float) -> bool:
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            return False
-        cob = msg.arbitration_id
-        if cob in self._own_tx:
-            return False  # our own frame, back from udp_multicast
-        handlers = self._routes.get(cob)
-        if handlers is None:
-            return False
-        data = bytes(msg.data)
-        for _owner, handler in handlers:
-            handler(cob, data, now)
-        return True
-
-    def _sender(self, owner: str) -> Callable[[int, bytes], None]:
-        def transmit(cob_id: int, data: bytes) -> None:
-            writer = self.writer
-            if writer is not None:
-                try:
-                    writer.send(cob_id, data)
-                except can.CanError:
-                    self.send_errors += 1
-            local = self._routes.get(cob_id)
-            if local is not None:
-                now = self.clock()
-                for other, handler in local:
-                    if other != owner:
-                        handler(cob_id, data, now)
-
-        return transmit
-
-    def _rebuild_routes(self) -> None:
-        routes: dict[int, list[tuple[str, Handler]]] = {0x000: [("", self._on_nmt)]}
-
-        def add(cob: int, owner: str, handler: Handler) -> None:
-            routes.setdefault(cob, []).append((owner, handler))
-
+    def _rebuild_tables(self) -> None:
+        """The nodes' PDO tables, 0x1016 entries and the receive routes, into the cycle."""
+        a = self.arrays
+        routes = a.routes_staged
+        routes[:] = 0
+        routes[0x000] |= ROUTE_PYTHON
         for node in self.nodes:
-            add(node.sdo_rx_cob_id, node.name, _sdo_handler(node))
+            node.stage(a)
+            bit = node.index
+            routes[node.sdo_rx_cob_id] |= ROUTE_PYTHON
+            routes[node.sync_cob_id] |= ROUTE_SYNC << bit
             for cob in node.pdos.rx_cob_ids():
-                add(cob, node.name, _rpdo_handler(node))
+                routes[cob] |= ROUTE_RPDO << bit
             for node_id in node.consumer_entries():
-                add(0x700 + node_id, node.name, node.on_heartbeat)
-        self._sync_cobs = frozenset(node.sync_cob_id for node in self.nodes)
-        for cob in self._sync_cobs:
-            add(cob, "", self._on_sync)
-        self._routes = routes
-        own: set[int] = set()
+                routes[0x700 + node_id] |= ROUTE_HEARTBEAT << bit
+            for cob in node.tx_cob_ids():
+                routes[cob] |= ROUTE_OWN
         for node in self.nodes:
-            own |= node.tx_cob_ids()
-        self._own_tx = frozenset(own)
+            self.link.command(COMMAND_TABLES, node.index)
 
-    # --- handlers --------------------------------------------------------------------------
+    # --- running ---------------------------------------------------------------------------
 
-    def _on_nmt(self, cob: int, data: bytes, now: float) -> None:
+    def boot(self) -> None:
+        """Power-on of both nodes (their boot-up frames wait for the cycle)."""
+        now_ns = native.monotonic_ns()
+        a = self.arrays
+        a.leg[0]["time_ns"] = now_ns
+        c = a.cycle[0]
+        c["started_ns"] = c["last_tick_ns"] = now_ns
+        self._started_s = time.monotonic()
         for node in self.nodes:
-            node.on_nmt(data, now)
+            node.boot(self._started_s)
+        for injection in self._boot_injections:
+            self.inject(injection)
 
-    def _on_sync(self, cob: int, data: bytes, now: float) -> None:
-        self.leg.advance_to(now)
-        nodes = [n for n in self.nodes if n.sync_cob_id == cob]
-        for node in nodes:
-            node.sync_tpdos(now)
-        self._sync_seen(now)
-        for node in nodes:
-            node.apply_rpdos()
-        self._control(now)
+    def start(self, rt_priority: int) -> None:
+        """The cycle on its own thread (SCHED_FIFO ``rt_priority`` where permitted, 0: no)."""
+        ready = threading.Event()
+        self._thread = threading.Thread(
+            target=self._thread_main, args=(rt_priority, ready), name="firmware-sim-cycle",
+            daemon=True,
+        )
+        self.link.alive = self._thread.is_alive
+        self.link.threaded = True
+        self._thread.start()
+        ready.wait()
 
-    def _sync_seen(self, now: float) -> None:
-        self.sync_count += 1
-        self._monitor_syncs += 1
-        last = self._last_sync_s
-        if last is not None:
-            interval = now - last
-            estimate = self._sync_period_s
-            if estimate is None:
-                self._sync_period_s = interval
-            elif interval < 4 * estimate:  # a gap is not a new period
-                self._sync_period_s = 0.9 * estimate + 0.1 * interval
-        self._last_sync_s = now
-        if self.drive.sync_lost:
-            self.drive.set_sync_lost(False)
+    def _thread_main(self, rt_priority: int, ready: threading.Event) -> None:
+        rt = self.realtime
+        if native.set_timer_slack_ns(1):
+            rt.timer_slack_ns = 1
+        if rt_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+                rt.scheduler = f"SCHED_FIFO {rt_priority}"
+            except OSError as exc:
+                rt.warnings.append(
+                    f"no SCHED_FIFO {rt_priority} ({exc.strerror}): the cycle runs under "
+                    "SCHED_OTHER and the machine's load delays its answers"
+                )
+        ready.set()
+        seed_noise(int(self.arrays.cycle[0]["seed"]))
+        self.passes = int(run_cycle(self.arrays))
 
-    def _control(self, now: float) -> None:
-        self.drive.control(now)
-        self._last_tick_s = now
-        for node in self.nodes:
-            node.tick_event_pdos(now)
+    def stop(self) -> None:
+        self.arrays.cycle[0]["stop"] = 1
+        self.link.wake()
+        if self._thread is not None:
+            self._thread.join(STOP_TIMEOUT_S)
+        self.link.threaded = False
 
-    # --- timers ----------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
 
-    def expected_sync_period_s(self) -> float | None:
-        cycle_us = self.drive_node.store.get_int((0x1006, 0))
-        return cycle_us * 1e-6 if cycle_us else self._sync_period_s
+    def serve(self, should_stop: Callable[[], bool]) -> None:
+        """The Python side until ``should_stop``: frames from the cycle, timers, monitor."""
+        link = self.link
+        while not should_stop():
+            if not self.running:
+                raise CycleGoneError("the simulator's cycle ended")
+            busy = self.serve_once()
+            if busy:
+                continue
+            timeout = min(self._deadline() - time.monotonic(), MAX_WAIT_S)
+            link.wait_notified(timeout)
 
-    def _sync_lost_at(self) -> float:
-        period = self.expected_sync_period_s()
-        if self._last_sync_s is None or period is None or self.drive.sync_lost:
-            return float("inf")
-        return self._last_sync_s + self.sync_lost_periods * period
+    def serve_once(self) -> bool:
+        """Handle what the cycle passed on and what is due; True if frames were handled."""
+        self._drain_events()
+        handled = self._drain_rx()
+        self._service(time.monotonic())
+        return handled
+
+    def step(self, rounds: int = 100) -> None:
+        """In-process tests: run the cycle in this thread until nothing waits, with the
+        Python side's work in between."""
+        c = self.arrays.cycle[0]
+        c["until_idle"] = 1
+        try:
+            for _ in range(rounds):
+                self.passes += int(run_cycle(self.arrays))
+                if not self.serve_once() and self.arrays.tx_head[0] == self.arrays.tx_head[1]:
+                    break
+        finally:
+            c["until_idle"] = 0
+
+    def _drain_events(self) -> None:
+        head = self.arrays.events_head
+        while head[1] < head[0]:
+            row = self.arrays.events[head[1] % RING_ROWS]
+            if row[EV_KIND] == EV_ERROR_HISTORY:
+                self.nodes[int(row[EV_NODE])].push_error(int(row[EV_A]))
+            head[1] += 1
+
+    def _drain_rx(self) -> bool:
+        a = self.arrays
+        head = a.rx_head
+        handled = False
+        while head[1] < head[0]:
+            row = a.rx_ring[head[1] % RING_ROWS]
+            cob, dlc = int(row[RX_COB]), int(row[RX_DLC])
+            data = int(row[RX_DATA]).to_bytes(8, "little", signed=True)[:dlc]
+            head[1] += 1
+            handled = True
+            self._drain_events()  # 0x1003 as of now, for an SDO read of it
+            now = time.monotonic()
+            if cob == 0x000:
+                for node in self.nodes:
+                    node.on_nmt(data, now)
+                continue
+            for node in self.nodes:
+                if cob == node.sdo_rx_cob_id:
+                    node.on_sdo(data, now)
+        return handled
 
     def _deadline(self) -> float:
-        deadline = min(self._last_tick_s + self.idle_tick_s, self._sync_lost_at())
+        deadline = float("inf")
         for node in self.nodes:
             deadline = min(deadline, node.next_deadline())
         if self._injections:
@@ -316,48 +412,63 @@ class Simulator:
     def _service(self, now: float) -> None:
         while self._injections and now >= self._started_s + self._injections[0].delay_s:
             self.inject(self._injections.pop(0))
-        if now >= self._sync_lost_at():
-            self.drive.set_sync_lost(True)
-        if now >= self._last_tick_s + self.idle_tick_s:
-            self.leg.advance_to(now)
-            self._control(now)
         for node in self.nodes:
             if now >= node.next_deadline():
                 node.service(now)
         if self.monitor is not None and now >= self._next_monitor_s:
             self.monitor.write(self.snapshot(now))
             self._next_monitor_s = now + self.monitor.period_s
-            self._monitor_syncs = 0
-            self._monitor_since_s = now
 
     # --- for the monitor and tests ---------------------------------------------------------
 
+    @property
+    def stale_syncs(self) -> int:
+        return int(self.arrays.cycle[0]["stale_syncs"])
+
+    @property
+    def sync_count(self) -> int:
+        return int(self.arrays.cycle[0]["syncs"])
+
     def snapshot(self, now: float) -> Snapshot:
-        elapsed = now - self._monitor_since_s
+        a = self.arrays
+        c = a.cycle[0]
+        since_s, since_syncs, since_bus_ns = self._monitor_base
+        elapsed = now - since_s
+        syncs, bus_ns = int(c["syncs"]), int(c["bus_busy_ns"])
+        self._monitor_base = (now, syncs, bus_ns)
         faults = []
         for node in self.nodes:
-            for (index, sub), value in node.store.values.items():
-                if index == FAULT_INDEX and sub and isinstance(value, int | float) and value:
-                    faults.append(f"{node.name}.{sub}={value:g}")
-        state = self.drive.machine.state
+            for slot, key in enumerate(SLOT_KEYS):
+                value = float(a.obj[node.index, slot])
+                if key[0] == FAULT_INDEX and key in node.store.variables and value:
+                    faults.append(f"{node.name}.{key[1]}={value:g}")
+        machine = cia402.Cia402(a.machine)
+        state = machine.state
         return Snapshot(
             time_s=now - self._started_s,
             drive_nmt=nmt_state_name(self.drive_node.nmt_state),
             sensor_nmt=nmt_state_name(self.sensor_node.nmt_state),
             state_402=state.value,
-            error_code=self.drive.machine.error_code if state is State.FAULT else 0,
-            angle_deg=math.degrees(self.leg.angle_rad),
-            torque_nm=self.leg.motor_torque_nm,
-            torque_permille=self.drive.torque_permille,
-            sync_hz=self._monitor_syncs / elapsed if elapsed > 0 else 0.0,
-            sync_lost=self.drive.sync_lost,
+            error_code=machine.error_code if state is cia402.State.FAULT else 0,
+            angle_deg=math.degrees(float(a.leg_state[0])),
+            torque_nm=float(a.leg[0]["motor_torque_nm"]),
+            torque_permille=int(a.drive[0]["torque_permille"]),
+            sync_hz=(syncs - since_syncs) / elapsed if elapsed > 0 else 0.0,
+            sync_lost=bool(a.drive[0]["sync_lost"]),
+            bus_load=(bus_ns - since_bus_ns) * 1e-9 / elapsed if elapsed > 0 else 0.0,
+            wire_model=bool(c["wire_model"]),
             faults=tuple(faults),
         )
 
 
-def _sdo_handler(node: Node) -> Handler:
-    return lambda cob, data, now: node.on_sdo(data, now)
+def _limits(node: Node, arrays: SimArrays) -> None:
+    """The EDS limits of the shared objects, for the cycle's checks of RPDO writes."""
+    for slot, key in enumerate(SLOT_KEYS):
+        var = node.store.variables.get(key)
+        if var is None:
+            continue
+        if var.min is not None and math.isinf(arrays.obj_min[node.index, slot]):
+            arrays.obj_min[node.index, slot] = var.min
+        if var.max is not None and math.isinf(arrays.obj_max[node.index, slot]):
+            arrays.obj_max[node.index, slot] = var.max
 
-
-def _rpdo_handler(node: Node) -> Handler:
-    return lambda cob, data, now: node.on_rpdo(cob, data)

@@ -7,17 +7,32 @@ one turn (single-turn), quantised (floor) — where the measured angle is
 
 negated when 0x6000 bit 0 (code sequence) is set, and shifted by the preset 0x6003 (writing
 P makes the current position read P). Injected "stuck" freezes the value.
+
+The reading is made in the compiled cycle (the jitted functions below); the noise is numba's
+generator, seeded by ``firmware-sim --seed`` in the cycle's thread.
 """
 
 from __future__ import annotations
 
 import math
-import random
 
-from firmware_sim import faults as F
-from firmware_sim.node import ERROR_REGISTER_COMMUNICATION, Node
-from firmware_sim.objects import ABORT_VALUE_HIGH, Key, SdoAbort, Value
-from firmware_sim.physics import Leg
+import numpy as np
+from numba import njit
+
+from firmware_sim.emcy import ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_GENERIC, emcy
+from firmware_sim.layout import (
+    O_MEASURING_RANGE,
+    O_OPERATING_PARAMETERS,
+    O_OPERATING_STATUS,
+    O_POSITION_VALUE,
+    O_PRESET,
+    O_RESOLUTION,
+    O_SENSOR_JUMP_DEG,
+    O_SENSOR_STUCK,
+    SENSOR,
+    SimArrays,
+)
+from firmware_sim.objects import ABORT_VALUE_HIGH, Key, ObjectStore, SdoAbort, Value
 from firmware_sim.units import angle_to_sensor_counts
 from kneectl.config import Config
 
@@ -38,69 +53,81 @@ def sensor_boot_values(cfg: Config) -> dict[Key, Value]:
 
 
 class AngleSensor:
-    def __init__(self, cfg: Config, node: Node, leg: Leg, rng: random.Random) -> None:
-        self.node = node
-        self.store = node.store
-        self.leg = leg
-        self.rng = rng
-        self.offset_rad = math.radians(cfg.sensor.mounting_offset_deg)
-        self.noise_rad = math.radians(cfg.sensor.noise_deg)
-        self.preset_counts = 0
-        self.frozen: int | None = None
-        store = self.store
-        store.bind_live((0x6004, 0), self.position_value)
-        store.bind_live((0x6002, 0), lambda: store.values[(0x6001, 0)])
-        store.bind_live((0x6500, 0), lambda: store.values[(0x6000, 0)])
+    """The sensor's rules on SDO writes (what the compiled cycle does is below)."""
+
+    def __init__(self, cfg: Config, store: ObjectStore, arrays: SimArrays) -> None:
+        self.store = store
+        s = arrays.sensor[0]
+        s["offset_rad"] = math.radians(cfg.sensor.mounting_offset_deg)
+        s["noise_rad"] = math.radians(cfg.sensor.noise_deg)
         store.on_write(0x6001, self._on_resolution)
-        store.on_write(0x6003, self._on_preset)
-        store.on_write(F.FAULT_INDEX, self._on_fault_injection)
-        node.app = self
-
-    def resolution(self) -> int:
-        return self.store.get_int((0x6001, 0))
-
-    def measured_angle_rad(self) -> float:
-        angle = self.leg.angle_rad + self.offset_rad
-        if self.noise_rad > 0:
-            angle += self.rng.gauss(0.0, self.noise_rad)
-        jump_deg = self.store.get_float((F.FAULT_INDEX, F.SUB_SENSOR_JUMP_DEG))
-        if jump_deg:
-            angle += math.radians(jump_deg)
-        if self.store.get_int((0x6000, 0)) & CODE_SEQUENCE_DOWN:
-            angle = -angle
-        return angle
-
-    def _raw_counts(self) -> int:
-        return angle_to_sensor_counts(self.measured_angle_rad(), self.resolution())
-
-    def position_value(self) -> int:
-        if self.frozen is not None:
-            return self.frozen
-        return (self._raw_counts() + self.preset_counts) % self.resolution()
 
     def _on_resolution(self, key: Key, value: Value) -> None:
         assert isinstance(value, int)
         physical = self.store.get_int((0x6501, 0))
         if value > physical:
             raise SdoAbort(ABORT_VALUE_HIGH, f"the sensor resolves {physical} units per turn")
-        self.preset_counts = 0
 
-    def _on_preset(self, key: Key, value: Value) -> None:
-        assert isinstance(value, int)
-        resolution = self.resolution()
-        self.preset_counts = (value - self._raw_counts()) % resolution
 
-    def _on_fault_injection(self, key: Key, value: Value) -> None:
-        if key[1] == F.SUB_SENSOR_STUCK:
-            self.frozen = self.position_value() if value else None
+# --- the compiled sensor -------------------------------------------------------------------
 
-    # --- Application -----------------------------------------------------------------------
 
-    def reset_application(self, now: float) -> None:
-        self.preset_counts = 0
+@njit(cache=True, nogil=True)
+def measured_angle_rad(a: SimArrays) -> float:  # pragma: no cover - jitted
+    s = a.sensor[0]
+    angle = a.leg_state[0] + s.offset_rad
+    if s.noise_rad > 0:
+        angle += np.random.normal(0.0, s.noise_rad)
+    jump_deg = a.obj[SENSOR, O_SENSOR_JUMP_DEG]
+    if jump_deg:
+        angle += math.radians(jump_deg)
+    if int(a.obj[SENSOR, O_OPERATING_PARAMETERS]) & CODE_SEQUENCE_DOWN:
+        angle = -angle
+    return float(angle)
 
-    def heartbeat_lost(self, node_id: int, now: float) -> None:
-        self.node.emcy(EMCY_HEARTBEAT, 0x01 | ERROR_REGISTER_COMMUNICATION)
 
-    def nmt_changed(self, old: int, new: int, now: float) -> None:
-        pass
+@njit(cache=True, nogil=True)
+def _raw_counts(a: SimArrays) -> int:  # pragma: no cover - jitted
+    return int(angle_to_sensor_counts(measured_angle_rad(a), int(a.obj[SENSOR, O_RESOLUTION])))
+
+
+@njit(cache=True, nogil=True)
+def position_value(a: SimArrays) -> int:  # pragma: no cover - jitted
+    s = a.sensor[0]
+    if s.frozen:
+        return int(s.frozen_counts)
+    counts: int = (_raw_counts(a) + s.preset_counts) % int(a.obj[SENSOR, O_RESOLUTION])
+    return counts
+
+
+@njit(cache=True, nogil=True)
+def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pragma: no cover
+    s = a.sensor[0]
+    if slot == O_RESOLUTION:
+        s.preset_counts = 0
+    elif slot == O_PRESET:
+        s.preset_counts = (int(value) - _raw_counts(a)) % int(a.obj[SENSOR, O_RESOLUTION])
+    elif slot == O_SENSOR_STUCK:
+        if value:
+            s.frozen_counts = position_value(a)
+            s.frozen = 1
+        else:
+            s.frozen = 0
+
+
+@njit(cache=True, nogil=True)
+def reset_application(a: SimArrays) -> None:  # pragma: no cover - jitted
+    a.sensor[0].preset_counts = 0
+
+
+@njit(cache=True, nogil=True)
+def heartbeat_lost(a: SimArrays, node_id: int, now_ns: int) -> None:  # pragma: no cover
+    emcy(a, SENSOR, EMCY_HEARTBEAT, ERROR_REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION, now_ns)
+
+
+@njit(cache=True, nogil=True)
+def refresh(a: SimArrays) -> None:  # pragma: no cover - jitted
+    obj = a.obj
+    obj[SENSOR, O_POSITION_VALUE] = position_value(a)
+    obj[SENSOR, O_MEASURING_RANGE] = obj[SENSOR, O_RESOLUTION]
+    obj[SENSOR, O_OPERATING_STATUS] = obj[SENSOR, O_OPERATING_PARAMETERS]

@@ -1,77 +1,186 @@
-"""Sending frames without python-can's per-frame cost, on python-can's own socket.
+"""The CAN wire model: a frame occupies the bus for its bit time, and only one at a time.
 
-A drive answers a SYNC within microseconds; python-can's ``Bus.send`` costs the simulator
-about 19 µs a frame here (a ``can.Message``, its checks, a msgpack pack of a dict; measured
-in tools/bench_frame_io.py and docs/firmware_sim.md), three times per SYNC. :class:`FrameWriter`
-writes the same bytes python-can would, straight to the bus's socket:
+udp_multicast and vcan deliver a frame in microseconds; a real bus at 1 Mbit/s takes about
+a tenth of a millisecond per frame, and a cycle's SYNC, three TPDOs and RPDO1 take about
+0.48 ms (BRIEF §3). So that the simulator's timing is a real bus's, every frame it sends goes
+through this model (on by default; ``firmware-sim --no-wire-time`` turns it off):
 
-* udp_multicast: the datagram python-can's ``pack_message`` makes for a data frame of that
-  COB-ID and length, built once by ``pack_message`` itself and kept as the bytes before and
-  after the data; each frame is then ``prefix + data + suffix`` sent to the group;
-* socketcan: Linux's ``struct can_frame`` (16 bytes, host order).
+* a frame's time on the wire is its **worst-case bit count** at ``bus.bitrate``: 55 + 10·n
+  bits for a standard frame with n data bytes, 80 + 10·n for an extended one (BRIEF §3:
+  44 + 8n bits of frame and 3 of interframe space, and a stuff bit after every 4 bits
+  of the 34 + 8n that are stuffed, the most stuffing can add). Worst case rather than the
+  stuffing the data actually needs: it is the bound a bus's timing is designed against,
+  it does not depend on the data, and it makes the cycle's wire time a constant the
+  tests and the benchmark can subtract (``cycle_wire_ns``);
+* the bus is free again when the last frame's bits end (``bus_free_ns``); every frame heard
+  (received from another node: SYNC, RPDOs, heartbeats, anything) occupies it from when it
+  arrived, after the frame before it;
+* frames waiting to be sent arbitrate as on CAN: when the bus becomes free, the lowest
+  COB-ID among those ready goes next (equal COB-IDs in the order queued), and once it has
+  started nothing pre-empts it. It is handed to the socket when its last bit would have
+  been sent, so a receiver sees it when a real bus would have delivered it.
 
-Any other interface goes through ``Bus.send``. Receiving stays python-can's.
+With the model off, frames go to the socket as soon as they are ready (lowest COB-ID first
+among those ready at once); the bus time is still counted for ``--monitor``'s bus load.
 """
 
 from __future__ import annotations
 
-import socket
-import struct
+import numpy as np
+from numba import njit
 
-import can
-from can.interfaces.udp_multicast.utils import pack_message
+from firmware_sim.layout import NEVER_NS, QUEUE_ROWS
 
-__all__ = ["FrameWriter"]
+__all__ = [
+    "cycle_wire_ns",
+    "drop_pdos",
+    "due",
+    "enqueue",
+    "frame_bits",
+    "frame_ns",
+    "heard",
+    "wake_ns",
+]
 
-_CAN_FRAME = struct.Struct("=IB3x8s")
+STANDARD_BITS = 55  # a standard frame without data, worst-case stuffing, interframe space
+EXTENDED_BITS = 80
+BITS_PER_BYTE = 10  # 8 data bits and the 2 stuff bits they may add
+CAN_SFF_MASK = 0x7FF
 
 
-class FrameWriter:
-    """``send(cob_id, data)`` for standard data frames on an open python-can bus."""
+@njit(cache=True, nogil=True)
+def frame_bits(dlc: int, extended: bool) -> int:  # pragma: no cover - jitted
+    n = min(max(dlc, 0), 8)
+    return (EXTENDED_BITS if extended else STANDARD_BITS) + BITS_PER_BYTE * n
 
-    def __init__(self, bus: can.BusABC) -> None:
-        self.bus = bus
-        self._templates: dict[tuple[int, int], tuple[bytes, bytes]] = {}
-        self._udp_socket: socket.socket | None = None
-        self._udp_destination: tuple[str, int] | None = None
-        self._can_socket: socket.socket | None = None
-        multicast = getattr(bus, "_multicast", None)
-        sock = getattr(multicast, "_socket", None)
-        destination = getattr(multicast, "_send_destination", None)
-        if isinstance(sock, socket.socket) and destination is not None:
-            self._udp_socket = sock
-            self._udp_destination = destination
-        elif getattr(bus, "channel_info", "").startswith("socketcan"):
-            can_socket = getattr(bus, "socket", None)
-            if isinstance(can_socket, socket.socket):
-                self._can_socket = can_socket
 
-    @property
-    def native(self) -> bool:
-        return self._udp_socket is not None or self._can_socket is not None
+@njit(cache=True, nogil=True)
+def frame_ns(bitrate: int, bits: int) -> int:  # pragma: no cover - jitted
+    return (bits * 1_000_000_000 + bitrate // 2) // bitrate
 
-    def _template(self, cob_id: int, dlc: int) -> tuple[bytes, bytes]:
-        key = (cob_id, dlc)
-        found = self._templates.get(key)
-        if found is None:
-            marker = bytes([0xAA]) * dlc
-            packed = pack_message(
-                can.Message(arbitration_id=cob_id, data=marker, is_extended_id=False)
-            )
-            head = packed.index(bytes([0xC4, dlc]) + marker) + 2  # bin8 header, then data
-            found = (packed[:head], packed[head + dlc :])
-            self._templates[key] = found
-        return found
 
-    def send(self, cob_id: int, data: bytes) -> None:
-        """Send; raises can.CanOperationError (an OSError underneath) when the bus refuses."""
-        try:
-            if self._udp_socket is not None:
-                prefix, suffix = self._template(cob_id, len(data))
-                self._udp_socket.sendto(prefix + data + suffix, self._udp_destination)  # type: ignore[arg-type]
-            elif self._can_socket is not None:
-                self._can_socket.send(_CAN_FRAME.pack(cob_id, len(data), data))
-            else:
-                self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
-        except OSError as exc:
-            raise can.CanOperationError(f"send failed: {exc}") from exc
+def cycle_wire_ns(bitrate: int, data_bytes: tuple[int, ...]) -> int:
+    """The wire time of standard frames with these data lengths, back to back."""
+    return sum(int(frame_ns(bitrate, int(frame_bits(n, False)))) for n in data_bytes)
+
+
+@njit(cache=True, nogil=True)
+def heard(cycle: np.ndarray, now_ns: int, dlc: int, extended: bool) -> None:  # pragma: no cover
+    """A frame from another node arrived: it had the bus after the frame before it."""
+    c = cycle[0]
+    t = frame_ns(c.bitrate, frame_bits(dlc, extended))
+    c.bus_busy_ns += t
+    if c.wire_model:
+        c.bus_free_ns = max(c.bus_free_ns, now_ns) + t
+
+
+@njit(cache=True, nogil=True)
+def enqueue(
+    cycle: np.ndarray,
+    queue: np.ndarray,
+    node: int,
+    kind: int,
+    cob: int,
+    dlc: int,
+    data: int,
+    ready_ns: int,
+) -> bool:  # pragma: no cover - jitted
+    """Queue a frame for the bus; False (counted) if the queue is full."""
+    c = cycle[0]
+    for i in range(QUEUE_ROWS):
+        r = queue[i]
+        if not r.used:
+            c.queued += 1
+            r.used = 1
+            r.order = c.queued
+            r.ready_ns = ready_ns
+            r.cob = cob
+            r.dlc = dlc
+            r.data = data
+            r.node = node
+            r.kind = kind
+            return True
+    c.queue_drops += 1
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _winner(queue: np.ndarray, by_ns: int) -> int:  # pragma: no cover - jitted
+    """Arbitration: the lowest COB-ID (then the oldest) of the frames ready by ``by_ns``."""
+    best = -1
+    for i in range(QUEUE_ROWS):
+        r = queue[i]
+        if r.used and r.ready_ns <= by_ns and (
+            best < 0
+            or r.cob < queue[best].cob
+            or (r.cob == queue[best].cob and r.order < queue[best].order)
+        ):
+            best = i
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _earliest_ready(queue: np.ndarray) -> int:  # pragma: no cover - jitted
+    earliest = NEVER_NS
+    for i in range(QUEUE_ROWS):
+        if queue[i].used and queue[i].ready_ns < earliest:
+            earliest = queue[i].ready_ns
+    return earliest
+
+
+@njit(cache=True, nogil=True)
+def due(cycle: np.ndarray, queue: np.ndarray, now_ns: int) -> int:  # pragma: no cover - jitted
+    """The queue row to hand to the socket now, or -1 (``wake_ns`` says when to ask again).
+    The caller sends it and frees the row (``used = 0``)."""
+    c = cycle[0]
+    if c.active >= 0:
+        if now_ns < c.active_end_ns:
+            return -1
+        row = c.active
+        c.active = -1
+        return int(row)
+    if not c.wire_model:
+        row = _winner(queue, now_ns)
+        if row >= 0:
+            r = queue[row]
+            c.bus_busy_ns += frame_ns(c.bitrate, frame_bits(r.dlc, r.cob > CAN_SFF_MASK))
+        return row
+    start = max(c.bus_free_ns, _earliest_ready(queue))
+    if start > now_ns:
+        return -1  # the bus is busy, or nothing is ready yet
+    row = _winner(queue, start)
+    r = queue[row]
+    t = frame_ns(c.bitrate, frame_bits(r.dlc, r.cob > CAN_SFF_MASK))
+    end = start + t
+    c.bus_free_ns = end
+    c.bus_busy_ns += t
+    if end <= now_ns:
+        return row
+    c.active = row
+    c.active_end_ns = end
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def wake_ns(cycle: np.ndarray, queue: np.ndarray) -> int:  # pragma: no cover - jitted
+    """When the queue needs the cycle next (NEVER_NS when it is empty)."""
+    c = cycle[0]
+    if c.active >= 0:
+        return int(c.active_end_ns)
+    earliest = _earliest_ready(queue)
+    if earliest >= NEVER_NS or not c.wire_model:
+        return earliest
+    return int(max(c.bus_free_ns, earliest))
+
+
+@njit(cache=True, nogil=True)
+def drop_pdos(
+    cycle: np.ndarray, queue: np.ndarray, node: int, kind: int
+) -> None:  # pragma: no cover - jitted
+    """Forget a node's queued frames of one kind that are not on the wire yet (NMT: a node
+    that leaves OPERATIONAL sends no more PDOs)."""
+    c = cycle[0]
+    for i in range(QUEUE_ROWS):
+        r = queue[i]
+        if r.used and r.node == node and r.kind == kind and i != c.active:
+            r.used = 0

@@ -4,24 +4,24 @@ SDO server writes it."""
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 
 import pytest
 
-from firmware_sim.node import Node
-from firmware_sim.objects import ObjectStore, SdoAbort
-from firmware_sim.runtime import DRIVE_EDS, load_od
+from firmware_sim.objects import SdoAbort
+from tests.firmware_sim.rig import SYNC, Rig
 
 INVALID = 0x80000000
+DRIVE_EMCY = 0x081
 
 
 class Bench:
-    def __init__(self) -> None:
-        self.sent: list[tuple[int, bytes]] = []
-        self.node = Node("drive", 1, ObjectStore(load_od(DRIVE_EDS, 1)),
-                         lambda cob, data: self.sent.append((cob, data)))
+    """The drive's store as the SDO server writes it, on a simulator run in this process."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.rig = rig
+        self.node = rig.sim.drive_node
         self.store = self.node.store
-        self.emcys: list[int] = []
-        self.node.pdos._emcy = self.emcys.append
 
     def write(self, index: int, sub: int, fmt: str, value: int) -> None:
         self.store.sdo_write(index, sub, struct.pack("<" + fmt, value))
@@ -33,15 +33,16 @@ class Bench:
 
 
 @pytest.fixture
-def b() -> Bench:
-    return Bench()
+def b() -> Iterator[Bench]:
+    with Rig() as rig:
+        yield Bench(rig)
 
 
 def test_defaults_are_the_brief_mapping(b: Bench) -> None:
     tpdos = {t.cob_id: t for t in b.node.pdos.tpdos}
     assert set(tpdos) == {0x181, 0x281}
-    assert tpdos[0x181].packer.format == "<Hih" and tpdos[0x181].trans_type == 1
-    assert tpdos[0x281].packer.format == "<i"
+    assert tpdos[0x181].fmt == "<Hih" and tpdos[0x181].trans_type == 1
+    assert tpdos[0x281].fmt == "<i"
     rpdo = b.node.pdos.rpdos[0x201]
     assert rpdo.keys == ((0x6040, 0), (0x6071, 0)) and rpdo.synchronous
 
@@ -93,7 +94,7 @@ def test_mapping_rules(b: Bench) -> None:
     b.write(0x1A00, 0, "B", 2)
     b.write(0x1800, 1, "I", 0x181)
     tpdo = next(t for t in b.node.pdos.tpdos if t.cob_id == 0x181)
-    assert tpdo.packer.format == "<ii"
+    assert tpdo.fmt == "<ii"
 
 
 def test_rpdo_mapping_needs_writable_objects(b: Bench) -> None:
@@ -104,35 +105,63 @@ def test_rpdo_mapping_needs_writable_objects(b: Bench) -> None:
 
 
 def test_synchronous_rpdo_waits_for_sync_asynchronous_applies_now(b: Bench) -> None:
-    pdos = b.node.pdos
-    pdos.receive(0x201, struct.pack("<Hh", 0x06, 123))
+    rig = b.rig
+    rig.send(0x201, struct.pack("<Hh", 0x06, 123))
+    rig.step()
     assert b.store.get((0x6071, 0)) == 0  # not before the SYNC
-    pdos.apply_pending()
+    rig.send(SYNC)
+    rig.step()
     assert b.store.get((0x6071, 0)) == 123
     b.write(0x1400, 1, "I", INVALID | 0x201)
     b.write(0x1400, 2, "B", 255)
     b.write(0x1400, 1, "I", 0x201)
-    pdos.receive(0x201, struct.pack("<Hh", 0x06, 77))
+    rig.send(0x201, struct.pack("<Hh", 0x06, 77))
+    rig.step()
     assert b.store.get((0x6071, 0)) == 77
 
 
+def emcys(sent: list) -> list[int]:  # type: ignore[type-arg]
+    return [struct.unpack_from("<H", s.data)[0] for s in sent if s.cob_id == DRIVE_EMCY]
+
+
 def test_rpdo_length_errors_emcy_once(b: Bench) -> None:
-    pdos = b.node.pdos
-    pdos.receive(0x201, b"\x06\x00\x10")  # 3 bytes of 4: not processed
-    pdos.receive(0x201, b"\x06\x00\x10")
-    pdos.apply_pending()
+    rig = b.rig
+    rig.send(0x201, b"\x06\x00\x10")  # 3 bytes of 4: not processed
+    rig.send(0x201, b"\x06\x00\x10")
+    rig.send(SYNC)
+    sent = rig.step()
     assert b.store.get((0x6071, 0)) == 0
-    assert b.emcys == [0x8210]
-    pdos.receive(0x201, struct.pack("<Hh", 0x06, 5))  # correct again: error cleared
-    pdos.receive(0x201, struct.pack("<Hh", 0x06, 9) + b"\xFF")  # too long: processed
-    pdos.apply_pending()
+    assert emcys(sent) == [0x8210]
+    rig.send(0x201, struct.pack("<Hh", 0x06, 5))  # correct again: error cleared
+    rig.send(0x201, struct.pack("<Hh", 0x06, 9) + b"\xFF")  # too long: processed
+    rig.send(SYNC)
+    sent = rig.step()
     assert b.store.get((0x6071, 0)) == 9
-    assert b.emcys == [0x8210, 0x8220]
+    assert emcys(sent) == [0x8220]
 
 
 def test_transmission_type_n_sends_every_nth_sync(b: Bench) -> None:
     b.write(0x1801, 1, "I", INVALID | 0x281)
     b.write(0x1801, 2, "B", 3)
     b.write(0x1801, 1, "I", 0x281)
-    sent = [sorted(cob for cob, _ in b.node.pdos.sync_frames()) for _ in range(6)]
+    sent = []
+    for _ in range(6):
+        b.rig.send(SYNC)
+        sent.append(sorted(s.cob_id for s in b.rig.step() if s.cob_id in (0x181, 0x281)))
     assert sent == [[0x181], [0x181], [0x181, 0x281], [0x181], [0x181], [0x181, 0x281]]
+
+
+def test_a_tpdo_carries_what_its_mapping_says(b: Bench) -> None:
+    """The cycle packs the objects the master mapped, in its order, not a fixed layout."""
+    b.write(0x1800, 1, "I", INVALID | 0x181)
+    b.write(0x1A00, 0, "B", 0)
+    b.write(0x1A00, 1, "I", 0x60770010)  # torque actual, i16
+    b.write(0x1A00, 2, "I", 0x60410010)  # statusword, u16
+    b.write(0x1A00, 3, "I", 0x60610008)  # modes of operation display, i8
+    b.write(0x1A00, 0, "B", 3)
+    b.write(0x1800, 1, "I", 0x181)
+    b.rig.send(SYNC)
+    tpdo1 = next(s for s in b.rig.step() if s.cob_id == 0x181)
+    torque, statusword, mode = struct.unpack("<hHb", tpdo1.data)
+    assert (torque, mode) == (0, 10)
+    assert statusword == b.store.get((0x6041, 0))

@@ -8,10 +8,9 @@ import struct
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.node import Node
-from firmware_sim.objects import ObjectStore
-from firmware_sim.runtime import DRIVE_EDS, SENSOR_EDS, load_od
+from firmware_sim.runtime import Simulator
 from firmware_sim.sdo_server import SdoServer
+from tests.firmware_sim.rig import offline_simulator
 
 KNOWN_ABORTS = {
     0x05030000, 0x05040000, 0x05040001, 0x06010000, 0x06010001, 0x06010002, 0x06020000,
@@ -20,9 +19,17 @@ KNOWN_ABORTS = {
 }
 
 
-def server(eds: str, node_id: int) -> SdoServer:
-    node = Node("n", node_id, ObjectStore(load_od(eds, node_id)), lambda cob_id, data: None)
-    return node.sdo
+_SIMULATOR: list[Simulator] = []
+
+
+def server(node: str) -> SdoServer:
+    """The node's SDO server, idle; one simulator for all examples (building one per example
+    would take most of the run), so the examples also see what earlier ones wrote."""
+    if not _SIMULATOR:
+        _SIMULATOR.append(offline_simulator())
+    s = _SIMULATOR[0].node_of(node).sdo
+    s.reset()
+    return s
 
 
 # requests biased towards objects that exist, so that real transfers happen too
@@ -48,7 +55,7 @@ def check(response: bytes | None) -> None:
 @settings(max_examples=300, deadline=None)
 @given(sequence=st.lists(requests, min_size=1, max_size=40))
 def test_drive_sdo_server_answers_any_request_sequence(sequence: list[bytes]) -> None:
-    s = server(DRIVE_EDS, 1)
+    s = server("drive")
     now = 0.0
     for request in sequence:
         now += 0.001
@@ -59,7 +66,7 @@ def test_drive_sdo_server_answers_any_request_sequence(sequence: list[bytes]) ->
 @settings(max_examples=150, deadline=None)
 @given(sequence=st.lists(requests, min_size=1, max_size=40))
 def test_sensor_sdo_server_answers_any_request_sequence(sequence: list[bytes]) -> None:
-    s = server(SENSOR_EDS, 2)
+    s = server("sensor")
     for i, request in enumerate(sequence):
         check(s.handle(request, i * 0.001))
 
@@ -67,4 +74,4 @@ def test_sensor_sdo_server_answers_any_request_sequence(sequence: list[bytes]) -
 @settings(max_examples=100, deadline=None)
 @given(data=st.binary(min_size=0, max_size=16))
 def test_short_and_long_requests_are_answered_or_ignored(data: bytes) -> None:
-    check(server(DRIVE_EDS, 1).handle(data, 0.0))
+    check(server("drive").handle(data, 0.0))

@@ -4,20 +4,20 @@ out (no bus): expedited and segmented both ways, and every abort code it gives."
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 
 import pytest
 
-from firmware_sim.node import Node
-from firmware_sim.objects import ObjectStore
-from firmware_sim.runtime import DRIVE_EDS, load_od
 from firmware_sim.sdo_server import SdoServer
+from tests.firmware_sim.rig import offline_simulator
 
 
 @pytest.fixture
-def server() -> SdoServer:
-    """The SDO server of a CiA 301 node (its 0x1003/0x1016/PDO rules) without application."""
-    node = Node("drive", 1, ObjectStore(load_od(DRIVE_EDS, 1)), lambda cob_id, data: None)
-    return node.sdo
+def server() -> Iterator[SdoServer]:
+    """The drive's SDO server (its 0x1003/0x1016/PDO rules and the drive's), no bus."""
+    sim = offline_simulator()
+    yield sim.drive_node.sdo
+    sim.link.close()
 
 
 def upload(index: int, sub: int) -> bytes:
