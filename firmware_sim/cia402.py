@@ -16,9 +16,8 @@ from __future__ import annotations
 import enum
 
 import numpy as np
-from numba import njit
 
-from firmware_sim.layout import MACHINE_DT
+from firmware_sim.layout import MACHINE_DT, cyclic
 
 __all__ = [
     "CW_DISABLE_VOLTAGE",
@@ -129,7 +128,7 @@ NEXT[QUICK_STOP, C_ENABLE] = T_RESUME  # 16
 QUICK_STOP_TO_DISABLED_MAX = 4  # 0x605A 0-4 end the quick stop in SWITCH ON DISABLED
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def decode_command(cw: int) -> int:  # pragma: no cover - jitted
     """The command of a controlword with bit 7 clear (CiA 402 table 5)."""
     if not cw & 0x02:
@@ -143,12 +142,12 @@ def decode_command(cw: int) -> int:  # pragma: no cover - jitted
     return C_ENABLE
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def output(m: np.ndarray) -> int:  # pragma: no cover - jitted
     return int(OUTPUT[m[0].state])
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def statusword(
     m: np.ndarray, voltage_enabled: bool, internal_limit: bool
 ) -> int:  # pragma: no cover - jitted
@@ -165,7 +164,7 @@ def statusword(
     return int(sw)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def power_up(m: np.ndarray) -> None:  # pragma: no cover - jitted
     """Transitions 0 and 1: initialisation done, SWITCH ON DISABLED."""
     m[0].state = DISABLED
@@ -173,7 +172,7 @@ def power_up(m: np.ndarray) -> None:  # pragma: no cover - jitted
     m[0].previous_controlword = 0
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def fault(m: np.ndarray, error_code: int) -> bool:  # pragma: no cover - jitted
     """Transition 13. True if this fault started a fault reaction (not already faulted)."""
     if m[0].state == FAULT or m[0].state == FAULT_REACTION:
@@ -183,7 +182,7 @@ def fault(m: np.ndarray, error_code: int) -> bool:  # pragma: no cover - jitted
     return True
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def quick_stop(m: np.ndarray, quick_stop_option: int) -> None:  # pragma: no cover - jitted
     """Transition 11 (from OPERATION ENABLED only); option 0 disables at once (11 + 12)."""
     if m[0].state != ENABLED:
@@ -191,7 +190,7 @@ def quick_stop(m: np.ndarray, quick_stop_option: int) -> None:  # pragma: no cov
     m[0].state = DISABLED if quick_stop_option == 0 else QUICK_STOP
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def disable_voltage(m: np.ndarray) -> None:  # pragma: no cover - jitted
     """The effect of a disable-voltage command, from any state that has one."""
     state = m[0].state
@@ -199,7 +198,7 @@ def disable_voltage(m: np.ndarray) -> None:  # pragma: no cover - jitted
         m[0].state = DISABLED
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def controlword(
     m: np.ndarray, cw: int, quick_stop_option: int, fault_persists: bool
 ) -> None:  # pragma: no cover - jitted
@@ -224,7 +223,7 @@ def controlword(
         m[0].state = target
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def tick(
     m: np.ndarray, standstill: bool, quick_stop_option: int, fault_reaction_option: int
 ) -> None:  # pragma: no cover - jitted

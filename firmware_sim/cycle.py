@@ -41,7 +41,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from numba import njit, types
+from numba import types
 
 from firmware_sim import device, drive, heartbeat, pdo
 from firmware_sim.frames import (
@@ -82,6 +82,7 @@ from firmware_sim.layout import (
     TX_DLC,
     TX_NODE,
     SimArrays,
+    cyclic,
 )
 from firmware_sim.physics import advance_leg
 from firmware_sim.wire import due, enqueue, heard, wake_ns
@@ -97,7 +98,6 @@ __all__ = [
     "COMMAND_WRITE",
     "execute",
     "run_cycle",
-    "seed_noise",
 ]
 
 # --- the mailbox's commands (runtime.py's Link sends them) -----------------------------------
@@ -123,7 +123,7 @@ NMT_COB = 0x000
 # --- small helpers --------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _clock(a: SimArrays) -> int:  # pragma: no cover - jitted
     """CLOCK_MONOTONIC, ns. Also a compiler barrier: stores before a call to libc are not
     moved after it (the other thread reads them in this order)."""
@@ -131,7 +131,7 @@ def _clock(a: SimArrays) -> int:  # pragma: no cover - jitted
     return t
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _notify(a: SimArrays) -> None:  # pragma: no cover - jitted
     """Wake the Python side (an eventfd: the counter adds up, one read clears it)."""
     fd = a.cycle[0].notify_fd
@@ -140,7 +140,7 @@ def _notify(a: SimArrays) -> None:  # pragma: no cover - jitted
         c_write(fd, a.scratch[SCRATCH_EVENTFD:].ctypes.data, 8)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _data_word(frame: np.ndarray) -> int:  # pragma: no cover - jitted
     word = 0
     for i in range(8):
@@ -151,7 +151,7 @@ def _data_word(frame: np.ndarray) -> int:  # pragma: no cover - jitted
 # --- NMT ----------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def set_nmt(a: SimArrays, node: int, state: int, now_ns: int) -> None:  # pragma: no cover
     """A new NMT state. Leaving OPERATIONAL: pending RPDOs and queued TPDOs are forgotten,
     and the drive stops as 0x605A says (drive.nmt_changed)."""
@@ -165,7 +165,7 @@ def set_nmt(a: SimArrays, node: int, state: int, now_ns: int) -> None:  # pragma
     device.nmt_changed(a, node, old, state, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _enter_bootup(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     """An NMT reset begins: the node is silent until the Python side has restored its
     parameters and sends the boot-up."""
@@ -174,7 +174,7 @@ def _enter_bootup(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no c
     heartbeat.disarm(a, node)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _nmt_command(a: SimArrays, dlc: int, word: int, now_ns: int) -> None:  # pragma: no cover
     """An NMT module-control frame, in order with the frames around it (a SYNC right after an
     NMT start is answered): the state changes here; a reset goes on to the Python side."""
@@ -198,7 +198,7 @@ def _nmt_command(a: SimArrays, dlc: int, word: int, now_ns: int) -> None:  # pra
 # --- the mailbox -------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def execute(a: SimArrays, now_ns: int) -> int:  # pragma: no cover - jitted
     """Carry out the mailbox's request; its result."""
     mb = a.mailbox[0]
@@ -232,7 +232,7 @@ def execute(a: SimArrays, now_ns: int) -> int:  # pragma: no cover - jitted
     return 0
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _mailbox(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     mb = a.mailbox[0]
     seq = mb.seq
@@ -245,7 +245,7 @@ def _mailbox(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     _notify(a)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _take_tx_ring(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     """Frames the Python side sends (SDO answers, boot-up), onto the transmit queue."""
     head = a.tx_head
@@ -267,7 +267,7 @@ def _take_tx_ring(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitt
 # --- receive --------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _control(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     drive.control(a, now_ns)
     a.cycle[0].last_tick_ns = now_ns
@@ -276,7 +276,7 @@ def _control(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
         pdo.event_tpdos(a, node, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _sync_seen(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     c = a.cycle[0]
     c.syncs += 1
@@ -291,7 +291,7 @@ def _sync_seen(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
         drive.set_sync_lost(a, False)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _on_sync(a: SimArrays, route: int, now_ns: int) -> None:  # pragma: no cover - jitted
     advance_leg(a.plant, a.leg, a.leg_state, now_ns)
     for node in range(NODES):
@@ -305,7 +305,7 @@ def _on_sync(a: SimArrays, route: int, now_ns: int) -> None:  # pragma: no cover
     _control(a, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _deliver(
     a: SimArrays, route: int, cob: int, dlc: int, word: int, skip_node: int, now_ns: int
 ) -> None:  # pragma: no cover - jitted
@@ -321,7 +321,7 @@ def _deliver(
             heartbeat.heard(a, node, cob - HEARTBEAT_BASE, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _to_python(
     a: SimArrays, cob: int, dlc: int, word: int, now_ns: int
 ) -> None:  # pragma: no cover - jitted
@@ -339,7 +339,7 @@ def _to_python(
     _notify(a)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _route(a: SimArrays, frame: np.ndarray) -> int:  # pragma: no cover - jitted
     """The route of a decoded frame; 0 for what no node takes (error, extended, remote)."""
     if frame[fr.F_FLAGS]:
@@ -347,7 +347,7 @@ def _route(a: SimArrays, frame: np.ndarray) -> int:  # pragma: no cover - jitted
     return int(a.routes[frame[fr.F_ID] & 0x7FF])
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _dispatch(a: SimArrays, frame: np.ndarray, now_ns: int) -> None:  # pragma: no cover - jitted
     flags = frame[fr.F_FLAGS]
     if flags & fr.FLAG_ERROR:
@@ -371,13 +371,13 @@ def _dispatch(a: SimArrays, frame: np.ndarray, now_ns: int) -> None:  # pragma: 
     _deliver(a, route, cob, dlc, word, -1, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _is_sync(a: SimArrays, frame: np.ndarray) -> bool:  # pragma: no cover - jitted
     route = _route(a, frame)
     return (route & ROUTE_SYNC_ANY) != 0 and not route & ROUTE_OWN
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _catch_up(a: SimArrays, first_ns: int) -> None:  # pragma: no cover - jitted
     """``a.frame`` is a SYNC: read what is queued behind it without waiting, answer only the
     newest SYNC of them, handle every other frame in order."""
@@ -409,7 +409,7 @@ def _catch_up(a: SimArrays, first_ns: int) -> None:  # pragma: no cover - jitted
             _dispatch(a, row, now)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _receive(a: SimArrays) -> None:  # pragma: no cover - jitted
     """Every frame waiting in the socket, without blocking."""
     c = a.cycle[0]
@@ -431,7 +431,7 @@ def _receive(a: SimArrays) -> None:  # pragma: no cover - jitted
 # --- timers ---------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _sync_lost_at(a: SimArrays) -> int:  # pragma: no cover - jitted
     c = a.cycle[0]
     cycle_us = a.obj[DRIVE, O_CYCLE_PERIOD_US]
@@ -441,7 +441,7 @@ def _sync_lost_at(a: SimArrays) -> int:  # pragma: no cover - jitted
     return int(c.last_sync_ns + c.sync_lost_periods * period_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _service(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     c = a.cycle[0]
     if now_ns >= _sync_lost_at(a):
@@ -457,7 +457,7 @@ def _service(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
             pdo.event_tpdos(a, node, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _next_deadline(a: SimArrays) -> int:  # pragma: no cover - jitted
     c = a.cycle[0]
     deadline: int = min(c.last_tick_ns + c.idle_tick_ns, _sync_lost_at(a))
@@ -472,7 +472,7 @@ def _next_deadline(a: SimArrays) -> int:  # pragma: no cover - jitted
 # --- transmit -------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _send_frame(a: SimArrays, cob: int, dlc: int, word: int) -> None:  # pragma: no cover
     c = a.cycle[0]
     for i in range(8):
@@ -484,7 +484,7 @@ def _send_frame(a: SimArrays, cob: int, dlc: int, word: int) -> None:  # pragma:
         c.send_errors += 1
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _transmit(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     while True:
         row = due(a.cycle, a.queue, now_ns)
@@ -501,7 +501,7 @@ def _transmit(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
 # --- the loop -------------------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _wait(a: SimArrays, timeout_ns: int) -> None:  # pragma: no cover - jitted
     """Until a frame comes, the Python side wakes us, or ``timeout_ns`` passed."""
     c = a.cycle[0]
@@ -517,7 +517,7 @@ def _wait(a: SimArrays, timeout_ns: int) -> None:  # pragma: no cover - jitted
         c_read(c.wake_fd, a.scratch[SCRATCH_EVENTFD:].ctypes.data, 8)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _idle(a: SimArrays) -> bool:  # pragma: no cover - jitted
     """Nothing to do but wait for a timer (the in-process tests' end of a step)."""
     if a.mailbox[0].seq != a.mailbox[0].ack or a.tx_head[1] < a.tx_head[0]:
@@ -531,13 +531,7 @@ def _idle(a: SimArrays) -> bool:  # pragma: no cover - jitted
     return bool(c_ppoll(p.ctypes.data, 1, a.scratch.ctypes.data, 0) == 0)
 
 
-@njit(cache=True, nogil=True)
-def seed_noise(seed: int) -> None:  # pragma: no cover - jitted
-    """numba's generator is per thread: seed it in the thread that runs the cycle."""
-    np.random.seed(seed)
-
-
-@njit(cache=True, nogil=True)
+@cyclic
 def run_cycle(a: SimArrays) -> int:  # pragma: no cover - jitted
     """Run until ``cycle.stop`` is set (or, with ``cycle.until_idle``, until nothing waits);
     the number of passes."""

@@ -3,10 +3,8 @@ the live objects, a lost heartbeat, an NMT change, a reset (drive.py, sensor.py)
 
 from __future__ import annotations
 
-from numba import njit
-
 from firmware_sim import drive, sensor
-from firmware_sim.layout import DRIVE, NEVER_NS, O_HEARTBEAT_MS, SimArrays
+from firmware_sim.layout import DRIVE, NEVER_NS, O_HEARTBEAT_MS, SimArrays, cyclic
 from firmware_sim.physics import advance_leg
 
 __all__ = ["SOURCE_PDO", "SOURCE_RESET", "SOURCE_SDO", "write_object"]
@@ -16,7 +14,7 @@ SOURCE_PDO = 1  # an RPDO: the EDS limits apply here (a refused value is not tak
 SOURCE_RESET = 2  # an NMT reset restoring a boot value: stored, no reaction
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def write_object(
     a: SimArrays, node: int, slot: int, value: float, source: int, now_ns: int
 ) -> bool:  # pragma: no cover - jitted
@@ -36,7 +34,7 @@ def write_object(
     return True
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def refresh(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
     """The node's live objects, as of the leg's state now."""
     if node == DRIVE:
@@ -45,13 +43,13 @@ def refresh(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
         sensor.refresh(a)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def refresh_now(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     advance_leg(a.plant, a.leg, a.leg_state, now_ns)
     refresh(a, node)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def heartbeat_lost(a: SimArrays, node: int, node_id: int, now_ns: int) -> None:  # pragma: no cover
     if node == DRIVE:
         drive.heartbeat_lost(a, node_id, now_ns)
@@ -59,7 +57,7 @@ def heartbeat_lost(a: SimArrays, node: int, node_id: int, now_ns: int) -> None: 
         sensor.heartbeat_lost(a, node_id, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def nmt_changed(
     a: SimArrays, node: int, old: int, new: int, now_ns: int
 ) -> None:  # pragma: no cover - jitted
@@ -67,7 +65,7 @@ def nmt_changed(
         drive.nmt_changed(a, old, new, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def reset_application(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
     if node == DRIVE:
         drive.reset_application(a)

@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
-
 from firmware_sim import cia402
 from firmware_sim.emcy import ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_GENERIC, emcy
 from firmware_sim.frames import STATE_OPERATIONAL, STATE_PRE_OPERATIONAL, heartbeat_consumer_entry
@@ -51,6 +49,7 @@ from firmware_sim.layout import (
     O_UNDER_VOLTAGE,
     O_VELOCITY,
     SimArrays,
+    cyclic,
 )
 from firmware_sim.objects import ABORT_VALUE_RANGE, Key, ObjectStore, SdoAbort, Value
 from firmware_sim.units import (
@@ -126,7 +125,7 @@ class Drive:
 # --- the compiled drive --------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def fault(
     a: SimArrays, error_code: int, error_register: int, now_ns: int
 ) -> None:  # pragma: no cover - jitted
@@ -134,7 +133,7 @@ def fault(
         emcy(a, DRIVE, error_code, error_register, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pragma: no cover
     """What a written object does (by SDO or RPDO; the value is stored already)."""
     d = a.drive[0]
@@ -158,7 +157,7 @@ def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pra
         a.leg[0].disturbance_nm = value
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def reset_application(a: SimArrays) -> None:  # pragma: no cover - jitted
     d = a.drive[0]
     cia402.power_up(a.machine)
@@ -168,7 +167,7 @@ def reset_application(a: SimArrays) -> None:  # pragma: no cover - jitted
     a.leg[0].motor_torque_nm = 0.0
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def heartbeat_lost(a: SimArrays, node_id: int, now_ns: int) -> None:  # pragma: no cover
     register = REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION
     if node_id != a.drive[0].master_node_id:
@@ -187,7 +186,7 @@ def heartbeat_lost(a: SimArrays, node_id: int, now_ns: int) -> None:  # pragma: 
     control(a, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def nmt_changed(a: SimArrays, old: int, new: int, now_ns: int) -> None:  # pragma: no cover
     if old == STATE_OPERATIONAL and cia402.output(a.machine) == cia402.OUT_COMMAND:
         # RPDOs stop being processed: do not hold the last torque; stop as commanded
@@ -196,7 +195,7 @@ def nmt_changed(a: SimArrays, old: int, new: int, now_ns: int) -> None:  # pragm
         fault(a, EMCY_UNDER_VOLTAGE, REGISTER_GENERIC | REGISTER_VOLTAGE, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def set_sync_lost(a: SimArrays, lost: bool) -> None:  # pragma: no cover - jitted
     d = a.drive[0]
     if lost and not d.sync_lost:
@@ -204,14 +203,14 @@ def set_sync_lost(a: SimArrays, lost: bool) -> None:  # pragma: no cover - jitte
     d.sync_lost = 1 if lost else 0
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _joint_nm_per_permille(a: SimArrays) -> float:  # pragma: no cover - jitted
     d = a.drive[0]
     rated = a.obj[DRIVE, O_RATED_TORQUE]
     return float(joint_torque_nm(1.0, rated, d.gear_ratio, d.gear_efficiency))
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _braking_permille(
     a: SimArrays, velocity_rad_s: float, limit: int, decel_slot: int
 ) -> int:  # pragma: no cover - jitted
@@ -229,7 +228,7 @@ def _braking_permille(
     return int(clamp(permille, -bound, bound))
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def control(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     """The state machine's automatic transitions and the motor torque; at every SYNC (after
     the RPDOs took effect) and on the idle tick."""
@@ -272,7 +271,7 @@ def control(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     )
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def refresh(a: SimArrays) -> None:  # pragma: no cover - jitted
     """The live objects from the drive's state and the leg's."""
     d = a.drive[0]

@@ -7,8 +7,6 @@ the Python side's (firmware_sim/node.py), told of each error code through the ev
 
 from __future__ import annotations
 
-from numba import njit
-
 from firmware_sim.frames import COB_INVALID, STATE_OPERATIONAL, STATE_PRE_OPERATIONAL
 from firmware_sim.layout import (
     EV_A,
@@ -21,6 +19,7 @@ from firmware_sim.layout import (
     O_SILENT,
     RING_ROWS,
     SimArrays,
+    cyclic,
 )
 from firmware_sim.wire import enqueue
 
@@ -31,7 +30,7 @@ ERROR_REGISTER_GENERIC = 0x01
 ERROR_REGISTER_COMMUNICATION = 0x10
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def push_event(a: SimArrays, kind: int, node: int, value: int) -> None:  # pragma: no cover
     head = a.events_head
     if head[0] - head[1] >= RING_ROWS:
@@ -43,7 +42,7 @@ def push_event(a: SimArrays, kind: int, node: int, value: int) -> None:  # pragm
     head[0] += 1
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def emcy(
     a: SimArrays, node: int, error_code: int, error_register: int, now_ns: int
 ) -> None:  # pragma: no cover - jitted

@@ -11,8 +11,6 @@ the cycle with the PDO tables.
 
 from __future__ import annotations
 
-from numba import njit
-
 from firmware_sim.device import heartbeat_lost
 from firmware_sim.layout import (
     KIND_HEARTBEAT,
@@ -23,6 +21,7 @@ from firmware_sim.layout import (
     O_SILENT,
     SCRATCH_CONSUMERS,
     SimArrays,
+    cyclic,
 )
 from firmware_sim.wire import enqueue
 
@@ -31,7 +30,7 @@ __all__ = ["check", "disarm", "heard", "next_check_ns", "produce", "take_consume
 HEARTBEAT_BASE = 0x700
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def produce(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     n = a.nodes[node]
     if now_ns < n.heartbeat_next_ns:
@@ -49,7 +48,7 @@ def produce(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover -
         n.heartbeat_next_ns = now_ns + period_ns
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def heard(a: SimArrays, node: int, node_id: int, now_ns: int) -> None:  # pragma: no cover
     """A heartbeat (or boot-up) of ``node_id``: (re)arms the monitoring of it."""
     for i in range(MAX_CONSUMERS):
@@ -58,7 +57,7 @@ def heard(a: SimArrays, node: int, node_id: int, now_ns: int) -> None:  # pragma
             e.seen_ns = now_ns
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def check(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     for i in range(MAX_CONSUMERS):
         e = a.consumers[node, i]
@@ -67,7 +66,7 @@ def check(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - j
             heartbeat_lost(a, node, e.node_id, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def next_check_ns(a: SimArrays, node: int) -> int:  # pragma: no cover - jitted
     deadline = NEVER_NS
     for i in range(MAX_CONSUMERS):
@@ -77,7 +76,7 @@ def next_check_ns(a: SimArrays, node: int) -> int:  # pragma: no cover - jitted
     return deadline
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def take_consumers(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
     """The staged 0x1016 entries become the ones in use; a node still monitored stays armed."""
     seen = a.scratch[SCRATCH_CONSUMERS : SCRATCH_CONSUMERS + MAX_CONSUMERS]
@@ -93,7 +92,7 @@ def take_consumers(a: SimArrays, node: int) -> None:  # pragma: no cover - jitte
         a.consumers[node, i].seen_ns = seen[i]
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def disarm(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
     for i in range(MAX_CONSUMERS):
         a.consumers[node, i].seen_ns = -1

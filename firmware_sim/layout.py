@@ -14,11 +14,27 @@ agree.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple, TypeVar, cast
 
 import numpy as np
+from numba import njit
 
-__all__ = ["SimArrays", "new_arrays"]
+__all__ = ["SimArrays", "cyclic", "new_arrays"]
+
+# The decorator of every function of the cycle: compiled once into numba's cache, the GIL
+# released, and without numba's reference counting (``_nrt=False``). The arrays belong to the
+# Simulator for as long as the cycle runs, so counting references to them is work without a
+# purpose; without it nothing can allocate (a function that would is refused when it is
+# compiled), and passing ``SimArrays`` (40 arrays) to a function that is not inlined costs
+# nanoseconds instead of the 0.9 µs that counting its 40 references took (measured on the
+# sensor's reading: 938 ns a call with, 7 ns without; docs/firmware_sim.md).
+_CYCLIC: Any = njit(cache=True, nogil=True, _nrt=False)  # type: ignore[call-overload]
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def cyclic(fn: _F) -> _F:
+    return cast(_F, _CYCLIC(fn))
 
 # --- nodes ----------------------------------------------------------------------------------
 DRIVE = 0
@@ -202,6 +218,7 @@ SENSOR_DT = np.dtype(
         ("preset_counts", np.int64),
         ("frozen", np.int64),
         ("frozen_counts", np.int64),
+        ("rng", np.uint64),  # the noise generator's state (sensor.py)
     ]
 )
 LEG_DT = np.dtype(
@@ -223,7 +240,6 @@ CYCLE_DT = np.dtype(
         ("notify_fd", np.int64),  # cycle -> Python: rx ring, mailbox answered
         ("stop", np.int64),
         ("until_idle", np.int64),  # return once nothing is waiting (in-process tests)
-        ("seed", np.int64),
         # timing
         ("started_ns", np.int64),
         ("idle_tick_ns", np.int64),

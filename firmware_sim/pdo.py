@@ -27,7 +27,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from firmware_sim.device import SOURCE_PDO, write_object
 from firmware_sim.emcy import ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_GENERIC, emcy
@@ -51,6 +50,7 @@ from firmware_sim.layout import (
     O_TPDO_DELAY_US,
     SLOT_OF,
     SimArrays,
+    cyclic,
 )
 from firmware_sim.objects import (
     ABORT_INCOMPATIBLE,
@@ -312,7 +312,7 @@ def _stage_row(
 # --- the compiled side ---------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def pack(a: SimArrays, node: int, k: int) -> int:  # pragma: no cover - jitted
     """TPDO ``k``'s data from the mapped objects: 8 bytes as one little-endian word."""
     word = 0
@@ -326,7 +326,7 @@ def pack(a: SimArrays, node: int, k: int) -> int:  # pragma: no cover - jitted
     return word
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _send(
     a: SimArrays, node: int, cob: int, dlc: int, word: int, ready_ns: int
 ) -> None:  # pragma: no cover - jitted
@@ -336,7 +336,7 @@ def _send(
     enqueue(a.cycle, a.queue, node, KIND_PDO, cob, dlc, word, ready_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def sync_tpdos(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     """The synchronous TPDOs of this SYNC (types 0-240), through the fault injection; the
     live objects must be refreshed first."""
@@ -378,7 +378,7 @@ def sync_tpdos(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cove
             short = False
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def event_tpdos(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     """Event-driven TPDOs (254/255): on change of the mapped data (not sooner than the
     inhibit time) and when the event timer expires."""
@@ -400,7 +400,7 @@ def event_tpdos(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cov
             _send(a, node, p.cob, p.length, word, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def next_event_ns(a: SimArrays, node: int) -> int:  # pragma: no cover - jitted
     deadline = NEVER_NS
     if a.nodes[node].nmt != STATE_OPERATIONAL:
@@ -412,7 +412,7 @@ def next_event_ns(a: SimArrays, node: int) -> int:  # pragma: no cover - jitted
     return deadline
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _apply(a: SimArrays, node: int, k: int, word: int, now_ns: int) -> None:  # pragma: no cover
     shift = 0
     entries = a.rpdo_map[node, k]
@@ -426,13 +426,13 @@ def _apply(a: SimArrays, node: int, k: int, word: int, now_ns: int) -> None:  # 
         shift += bits
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _length_error(a: SimArrays, node: int, code: int, now_ns: int) -> None:  # pragma: no cover
     register = int(a.obj[node, O_ERROR_REGISTER])
     emcy(a, node, code, register | ERROR_REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def find_rpdo(a: SimArrays, node: int, cob: int) -> int:  # pragma: no cover - jitted
     for k in range(MAX_PDOS):
         if a.rpdo[node, k].valid and a.rpdo[node, k].cob == cob:
@@ -440,7 +440,7 @@ def find_rpdo(a: SimArrays, node: int, cob: int) -> int:  # pragma: no cover - j
     return -1
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def receive_rpdo(
     a: SimArrays, node: int, k: int, dlc: int, word: int, now_ns: int
 ) -> None:  # pragma: no cover - jitted
@@ -468,7 +468,7 @@ def receive_rpdo(
         _apply(a, node, k, word, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def apply_pending(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     """At SYNC: the synchronous RPDOs received since the previous SYNC take effect."""
     for k in range(MAX_PDOS):
@@ -478,7 +478,7 @@ def apply_pending(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no c
             _apply(a, node, k, run.pending_data, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def stop_pdos(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
     """Leaving OPERATIONAL (or a reset): pending RPDOs and queued TPDOs are forgotten."""
     for k in range(MAX_PDOS):
@@ -486,7 +486,7 @@ def stop_pdos(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
     drop_pdos(a.cycle, a.queue, node, KIND_PDO)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def take_tables(a: SimArrays, node: int) -> None:  # pragma: no cover - jitted
     """The staged PDO tables of ``node`` become the ones in use. A TPDO keeps its SYNC count
     (a remapping does not restart an every-n-th-SYNC schedule), a pending RPDO is kept if its

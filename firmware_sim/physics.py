@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from firmware_sim.layout import cyclic
 from kneectl.config import Config
 from kneectl.plant import advance, plant_vector
 
@@ -39,7 +39,7 @@ def init_leg(
     return pp
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def advance_leg(
     pp: np.ndarray, leg: np.ndarray, state: np.ndarray, now_ns: int
 ) -> None:  # pragma: no cover - jitted

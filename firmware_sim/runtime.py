@@ -35,13 +35,14 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
+from typing import Any
 
 import numba
 import numpy as np
 from canopen.objectdictionary import ObjectDictionary, import_od
 
 from firmware_sim import cia402
-from firmware_sim.cycle import COMMAND_TABLES, execute, run_cycle, seed_noise
+from firmware_sim.cycle import COMMAND_TABLES, execute, run_cycle
 from firmware_sim.drive import Drive, drive_boot_values
 from firmware_sim.faults import FAULT_INDEX, Injection
 from firmware_sim.layout import (
@@ -72,7 +73,7 @@ from firmware_sim.monitor import Monitor, Snapshot
 from firmware_sim.node import Node, nmt_state_name
 from firmware_sim.objects import ObjectStore
 from firmware_sim.physics import init_leg
-from firmware_sim.sensor import AngleSensor, sensor_boot_values
+from firmware_sim.sensor import AngleSensor, seed_noise, sensor_boot_values
 from kneectl.bus import native
 from kneectl.config import Config
 
@@ -191,7 +192,7 @@ class Simulator:
         self.arrays = arrays
         c = arrays.cycle[0]
         c["fd"] = -1
-        c["seed"] = seed
+        seed_noise(arrays, seed)
         c["idle_tick_ns"] = round(sim.idle_tick_s * 1e9)
         c["sync_lost_periods"] = sim.sync_lost_periods
         c["wire_model"] = 1 if wire_time else 0
@@ -260,7 +261,8 @@ class Simulator:
     def compile(self) -> float:
         """Compile (or load from numba's cache) the cycle for these arrays; seconds."""
         t0 = time.perf_counter()
-        run_cycle.compile((numba.typeof(self.arrays),))  # type: ignore[no-untyped-call]
+        dispatcher: Any = run_cycle
+        dispatcher.compile((numba.typeof(self.arrays),))  # type: ignore[no-untyped-call]
         return time.perf_counter() - t0
 
     def _rebuild_tables(self) -> None:
@@ -324,7 +326,6 @@ class Simulator:
                     "SCHED_OTHER and the machine's load delays its answers"
                 )
         ready.set()
-        seed_noise(int(self.arrays.cycle[0]["seed"]))
         self.passes = int(run_cycle(self.arrays))
 
     def stop(self) -> None:

@@ -8,8 +8,10 @@ one turn (single-turn), quantised (floor) — where the measured angle is
 negated when 0x6000 bit 0 (code sequence) is set, and shifted by the preset 0x6003 (writing
 P makes the current position read P). Injected "stuck" freezes the value.
 
-The reading is made in the compiled cycle (the jitted functions below); the noise is numba's
-generator, seeded by ``firmware-sim --seed`` in the cycle's thread.
+The reading is made in the compiled cycle (the jitted functions below). The noise comes from
+a generator of the sensor's own (xorshift64*, Box-Muller), seeded by ``firmware-sim --seed``:
+numba's ``np.random`` fetches its per-thread state in every function that can reach it,
+measured at 0.9 µs a call even where the draw is skipped (noise off), several times a SYNC.
 """
 
 from __future__ import annotations
@@ -17,7 +19,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from firmware_sim.emcy import ERROR_REGISTER_COMMUNICATION, ERROR_REGISTER_GENERIC, emcy
 from firmware_sim.layout import (
@@ -31,14 +32,16 @@ from firmware_sim.layout import (
     O_SENSOR_STUCK,
     SENSOR,
     SimArrays,
+    cyclic,
 )
 from firmware_sim.objects import ABORT_VALUE_HIGH, Key, ObjectStore, SdoAbort, Value
 from firmware_sim.units import angle_to_sensor_counts
 from kneectl.config import Config
 
-__all__ = ["AngleSensor", "sensor_boot_values"]
+__all__ = ["AngleSensor", "seed_noise", "sensor_boot_values"]
 
 EMCY_HEARTBEAT = 0x8130
+MASK64 = (1 << 64) - 1
 CODE_SEQUENCE_DOWN = 0x0001  # 0x6000 bit 0
 
 
@@ -72,12 +75,38 @@ class AngleSensor:
 # --- the compiled sensor -------------------------------------------------------------------
 
 
-@njit(cache=True, nogil=True)
+def seed_noise(arrays: SimArrays, seed: int) -> None:
+    """A non-zero generator state from any seed (splitmix64's first output)."""
+    z = (seed + 0x9E3779B97F4A7C15) & MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
+    arrays.sensor[0]["rng"] = (z ^ (z >> 31)) or 1
+
+
+@cyclic
+def _uniform(sensor: np.ndarray) -> float:  # pragma: no cover - jitted
+    """(0, 1], xorshift64* (Vigna 2016)."""
+    s = sensor[0]
+    x = s.rng
+    x ^= x >> np.uint64(12)
+    x ^= x << np.uint64(25)
+    x ^= x >> np.uint64(27)
+    s.rng = x
+    return float(((x * np.uint64(0x2545F4914F6CDD1D)) >> np.uint64(11)) + np.uint64(1)) * 2.0**-53
+
+
+@cyclic
+def gauss(sensor: np.ndarray) -> float:  # pragma: no cover - jitted
+    """A standard normal draw (Box-Muller)."""
+    return math.sqrt(-2.0 * math.log(_uniform(sensor))) * math.cos(2.0 * math.pi * _uniform(sensor))
+
+
+@cyclic
 def measured_angle_rad(a: SimArrays) -> float:  # pragma: no cover - jitted
     s = a.sensor[0]
     angle = a.leg_state[0] + s.offset_rad
     if s.noise_rad > 0:
-        angle += np.random.normal(0.0, s.noise_rad)
+        angle += s.noise_rad * gauss(a.sensor)
     jump_deg = a.obj[SENSOR, O_SENSOR_JUMP_DEG]
     if jump_deg:
         angle += math.radians(jump_deg)
@@ -86,12 +115,12 @@ def measured_angle_rad(a: SimArrays) -> float:  # pragma: no cover - jitted
     return float(angle)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _raw_counts(a: SimArrays) -> int:  # pragma: no cover - jitted
     return int(angle_to_sensor_counts(measured_angle_rad(a), int(a.obj[SENSOR, O_RESOLUTION])))
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def position_value(a: SimArrays) -> int:  # pragma: no cover - jitted
     s = a.sensor[0]
     if s.frozen:
@@ -100,7 +129,7 @@ def position_value(a: SimArrays) -> int:  # pragma: no cover - jitted
     return counts
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pragma: no cover
     s = a.sensor[0]
     if slot == O_RESOLUTION:
@@ -115,17 +144,17 @@ def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pra
             s.frozen = 0
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def reset_application(a: SimArrays) -> None:  # pragma: no cover - jitted
     a.sensor[0].preset_counts = 0
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def heartbeat_lost(a: SimArrays, node_id: int, now_ns: int) -> None:  # pragma: no cover
     emcy(a, SENSOR, EMCY_HEARTBEAT, ERROR_REGISTER_GENERIC | ERROR_REGISTER_COMMUNICATION, now_ns)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def refresh(a: SimArrays) -> None:  # pragma: no cover - jitted
     obj = a.obj
     obj[SENSOR, O_POSITION_VALUE] = position_value(a)

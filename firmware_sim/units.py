@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from firmware_sim.layout import cyclic
 
 __all__ = [
     "I32_MAX",
@@ -36,39 +36,39 @@ I32_MAX = (1 << 31) - 1
 TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def clamp(value: int, lo: int, hi: int) -> int:
     return lo if value < lo else hi if value > hi else value
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def wrap_i32(value: int) -> int:
     """Two's-complement wrap of a position counter (as the drive's 32-bit counter does)."""
     return ((value - I32_MIN) & 0xFFFFFFFF) + I32_MIN
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def joint_angle_to_counts(angle_rad: float, counts_per_turn: int, gear_ratio: float) -> int:
     """Motor encoder increments for a joint angle (unwrapped)."""
     return round(angle_rad / TWO_PI * gear_ratio * counts_per_turn)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def counts_to_joint_angle_rad(counts: int, counts_per_turn: int, gear_ratio: float) -> float:
     return counts / (counts_per_turn * gear_ratio) * TWO_PI
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def joint_velocity_to_motor_rpm(velocity_rad_s: float, gear_ratio: float) -> int:
     return clamp(round(velocity_rad_s * gear_ratio * 60.0 / TWO_PI), I32_MIN, I32_MAX)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def motor_rpm_to_joint_velocity_rad_s(rpm: float, gear_ratio: float) -> float:
     return rpm * TWO_PI / 60.0 / gear_ratio
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def joint_torque_nm(
     torque_permille: float, rated_torque_unm: int, gear_ratio: float, gear_efficiency: float
 ) -> float:
@@ -76,12 +76,12 @@ def joint_torque_nm(
     return torque_permille / 1000.0 * rated_torque_unm * 1e-6 * gear_ratio * gear_efficiency
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def angle_to_sensor_counts(angle_rad: float, counts_per_turn: int) -> int:
     """CiA 406 single-turn position value: quantised, wrapped into [0, counts_per_turn)."""
     return math.floor(angle_rad / TWO_PI * counts_per_turn) % counts_per_turn
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def sensor_counts_to_angle_rad(counts: int, counts_per_turn: int) -> float:
     return counts / counts_per_turn * TWO_PI

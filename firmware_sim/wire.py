@@ -27,9 +27,8 @@ among those ready at once); the bus time is still counted for ``--monitor``'s bu
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
-from firmware_sim.layout import NEVER_NS, QUEUE_ROWS
+from firmware_sim.layout import NEVER_NS, QUEUE_ROWS, cyclic
 
 __all__ = [
     "cycle_wire_ns",
@@ -48,13 +47,13 @@ BITS_PER_BYTE = 10  # 8 data bits and the 2 stuff bits they may add
 CAN_SFF_MASK = 0x7FF
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def frame_bits(dlc: int, extended: bool) -> int:  # pragma: no cover - jitted
     n = min(max(dlc, 0), 8)
     return (EXTENDED_BITS if extended else STANDARD_BITS) + BITS_PER_BYTE * n
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def frame_ns(bitrate: int, bits: int) -> int:  # pragma: no cover - jitted
     return (bits * 1_000_000_000 + bitrate // 2) // bitrate
 
@@ -64,7 +63,7 @@ def cycle_wire_ns(bitrate: int, data_bytes: tuple[int, ...]) -> int:
     return sum(int(frame_ns(bitrate, int(frame_bits(n, False)))) for n in data_bytes)
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def heard(cycle: np.ndarray, now_ns: int, dlc: int, extended: bool) -> None:  # pragma: no cover
     """A frame from another node arrived: it had the bus after the frame before it."""
     c = cycle[0]
@@ -74,7 +73,7 @@ def heard(cycle: np.ndarray, now_ns: int, dlc: int, extended: bool) -> None:  # 
         c.bus_free_ns = max(c.bus_free_ns, now_ns) + t
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def enqueue(
     cycle: np.ndarray,
     queue: np.ndarray,
@@ -104,7 +103,7 @@ def enqueue(
     return False
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _winner(queue: np.ndarray, by_ns: int) -> int:  # pragma: no cover - jitted
     """Arbitration: the lowest COB-ID (then the oldest) of the frames ready by ``by_ns``."""
     best = -1
@@ -119,7 +118,7 @@ def _winner(queue: np.ndarray, by_ns: int) -> int:  # pragma: no cover - jitted
     return best
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def _earliest_ready(queue: np.ndarray) -> int:  # pragma: no cover - jitted
     earliest = NEVER_NS
     for i in range(QUEUE_ROWS):
@@ -128,7 +127,7 @@ def _earliest_ready(queue: np.ndarray) -> int:  # pragma: no cover - jitted
     return earliest
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def due(cycle: np.ndarray, queue: np.ndarray, now_ns: int) -> int:  # pragma: no cover - jitted
     """The queue row to hand to the socket now, or -1 (``wake_ns`` says when to ask again).
     The caller sends it and frees the row (``used = 0``)."""
@@ -161,7 +160,7 @@ def due(cycle: np.ndarray, queue: np.ndarray, now_ns: int) -> int:  # pragma: no
     return -1
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def wake_ns(cycle: np.ndarray, queue: np.ndarray) -> int:  # pragma: no cover - jitted
     """When the queue needs the cycle next (NEVER_NS when it is empty)."""
     c = cycle[0]
@@ -173,7 +172,7 @@ def wake_ns(cycle: np.ndarray, queue: np.ndarray) -> int:  # pragma: no cover - 
     return int(max(c.bus_free_ns, earliest))
 
 
-@njit(cache=True, nogil=True)
+@cyclic
 def drop_pdos(
     cycle: np.ndarray, queue: np.ndarray, node: int, kind: int
 ) -> None:  # pragma: no cover - jitted

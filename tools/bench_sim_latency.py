@@ -1,30 +1,32 @@
 #!/usr/bin/env python3
-"""SYNC → last TPDO latency of firmware_sim, with bare echo round trips as the baseline.
+"""SYNC → last TPDO latency of firmware_sim against the floor of a compiled echo, in one run.
 
-    .venv/bin/python tools/bench_sim_latency.py [--cycles 5000] [--period-s 0.001] [--json out.json]
+    .venv/bin/python tools/bench_sim_latency.py [--cycles 5000] [--rounds 2] [--json out.json]
+                                                [--python-path-commit 7a61914] [--no-rt]
 
-A master in this process sends SYNC at the period and reads the three TPDOs of that SYNC
-(drive 0x181, 0x281, sensor 0x182), then sends RPDO1 (enable operation, a 1 Hz torque
-sine of ±10 N·m at the joint) and, every 10 ms, its heartbeat: what the daemon does, so the
-simulator's physics and drive run as in use. Latency: ``perf_counter`` just before the SYNC
-is sent to just after the last of the three TPDOs is read, in the master — so it includes
-the master's own send and receive path, as the daemon would see it.
+A master in this process (numba, the daemon's native socket and frame codecs) sends SYNC
+every 1 ms on a fresh udp_multicast group and times, on CLOCK_MONOTONIC in the same
+compiled loop, from just before the SYNC's ``sendto`` to just after the ``recv`` of the last
+of the three TPDOs of that SYNC (drive 0x181 and 0x281, sensor 0x182); then it sends RPDO1
+(shutdown, switch on, enable operation, then a 1 Hz ±10 N·m torque sine) and, every 10 ms,
+its heartbeat: what the daemon's cycle does, so the simulator's physics and drive run as in
+use. A cycle whose three TPDOs are not in within ``--window-s`` counts as missing and as an
+infinite latency in the percentiles. Responders, each in its own process, in turn, and the
+whole set ``--rounds`` times, alternating, so all see the same load:
 
-(Kernel receive timestamps would leave the master's receive path out, but on this VM they
-are ~11 ms off CLOCK_REALTIME and do not even order with the user-space receipt of the same
-frames, so they are not used.)
+* **compiled echo** (the floor): a numba loop on the same native socket that answers each
+  SYNC with the three frames and does nothing else;
+* **today's Python path**: firmware_sim as of ``--python-path-commit`` (the last before the
+  compiled cycle), taken from git into out/ and run from there, at the same SCHED_FIFO
+  priority as the compiled one;
+* **compiled firmware_sim** with ``--no-wire-time``, and with the wire model (the default),
+  whose latency includes the wire time of the SYNC and the three TPDOs at ``bus.bitrate``
+  (firmware_sim/wire.py): the table also gives it minus that.
 
-Baseline, same bus kind, same pacing, same master, in the same run: a second process that
-echoes each request with 1 frame (the bare round trip) or with 3 frames (the simulator's
-reply pattern), python-can recv → send and nothing else, measured before and after the
-simulator. Simulator minus echo-3 is the simulator's own work (physics, state machine,
-PDO packing).
-
-With ``--localnode`` it also measures a prototype of the other design: the two nodes as
-``canopen.LocalNode`` objects in a ``canopen.Network`` (python-can's Notifier thread
-dispatches SYNC and SDO), the TPDOs sent by canopen's PDO classes, the leg integrated by the
-same ``kneectl.plant.advance`` on SYNC and on a 2 ms timer thread, the heartbeats from
-canopen's periodic tasks. And the SDO round trip (expedited upload of 0x1000) of both.
+Also the SDO expedited upload round trip (0x1000) of each simulator, and the compiled SYNC
+path's own work in this process (``cycle._on_sync`` on an offline simulator, no I/O).
+Prints JSON (``--json`` writes it too); ``--table`` prints the docs/benchmarks.md table of
+such files.
 """
 
 from __future__ import annotations
@@ -34,404 +36,354 @@ import json
 import math
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-import can  # noqa: E402
-
-from firmware_sim.bus import BusSpec, open_bus, parse_bus_spec  # noqa: E402
+from firmware_sim import cycle  # noqa: E402
+from firmware_sim.frames import STATE_OPERATIONAL  # noqa: E402
+from firmware_sim.layout import ROUTE_SYNC, SimArrays, cyclic  # noqa: E402
+from firmware_sim.runtime import Simulator  # noqa: E402
+from firmware_sim.wire import cycle_wire_ns  # noqa: E402
+from kneectl.bus import frames as fr  # noqa: E402
+from kneectl.bus import native  # noqa: E402
+from kneectl.bus.spec import BusSpec, parse_bus  # noqa: E402
 from kneectl.config import load_config  # noqa: E402
 
-ECHO_REQUEST = 0x7E0
-ECHO_REPLY = 0x7E1
 SYNC = 0x080
 TPDOS = (0x181, 0x281, 0x182)
+TPDO_BYTES = (8, 4, 4)
 RPDO1 = 0x201
 MASTER_HEARTBEAT = 0x77F
+SENSOR_BOOTUP = 0x702
+SDO_REQUEST, SDO_RESPONSE = 0x601, 0x581
+PYTHON_PATH_COMMIT = "7a61914"  # firmware_sim's Python cycle, the last before the compiled one
+SIM_RT_PRIORITY = 50
+MASTER_RT_PRIORITY = 80  # the daemon's cycle priority
+RX_BYTES = native.receive_buffer().size
 
 
-@dataclass
-class Run:
-    name: str
-    latency_us: list[float] = field(default_factory=list)
-    missing: int = 0
-
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"name": self.name, "samples": len(self.latency_us),
-                               "missing": self.missing}
-        if self.latency_us:
-            a = np.asarray(self.latency_us)
-            for label, q in (("median", 50), ("p90", 90), ("p99", 99), ("p99.9", 99.9)):
-                out[f"{label}_us"] = round(float(np.percentile(a, q)), 1)
-            out["max_us"] = round(float(a.max()), 1)
-        return out
+# --- the compiled master and echo ----------------------------------------------------------
 
 
-def fresh_group() -> str:
-    n = (os.getpid() & 0xFFFF) << 8 | 0xB7
-    return f"239.{(n >> 16) & 0xFF}.{(n >> 8) & 0xFF}.{n & 0xFF}"
+@njit(cache=True, nogil=True)
+def _send(
+    fd: int, wire: int, addr: np.ndarray, addr_len: int, out: np.ndarray, data: np.ndarray,
+    cob: int, dlc: int,
+) -> None:  # pragma: no cover - jitted
+    n = fr.encode_frame(wire, cob, dlc, data, out)
+    native.send_bytes(fd, out, n, addr, addr_len)
 
 
-def echo_server(spec: BusSpec, replies: int) -> None:
-    """The baseline peer: answer ECHO_REQUEST with ``replies`` frames, nothing else."""
-    bus = open_bus(spec)
-    bus.send(can.Message(arbitration_id=ECHO_REPLY, data=b"ready", is_extended_id=False))
-    try:
+@njit(cache=True, nogil=True)
+def master(
+    fd: int, wire: int, addr: np.ndarray, addr_len: int, pollfd: np.ndarray,
+    cycles: int, period_ns: int, window_ns: int, torque_permille: int, latency_ns: np.ndarray,
+) -> int:  # pragma: no cover - jitted
+    """SYNC every period; ``latency_ns[k]``: SYNC → last TPDO of cycle k (-1: missing)."""
+    rx = np.zeros(RX_BYTES, np.uint8)
+    out = np.zeros(rx.size, np.uint8)
+    data = np.zeros(8, np.uint8)
+    frame = np.zeros(fr.FRAME_SIZE, np.int64)
+    ts = np.zeros(2, np.int64)
+    deadline = native.now_ns(ts)
+    for k in range(cycles):
+        deadline += period_ns
+        native.sleep_until_ns(ts, deadline)
+        while native.recv_bytes(fd, rx) >= 0:  # late answers of the last cycle
+            pass
+        t0 = native.now_ns(ts)
+        _send(fd, wire, addr, addr_len, out, data, SYNC, 0)
+        got = 0
+        latency_ns[k] = -1
+        while got != 7:
+            left = t0 + window_ns - native.now_ns(ts)
+            if left <= 0 or not native.wait_readable_ns(pollfd, ts, left):
+                break
+            while got != 7:
+                n = native.recv_bytes(fd, rx)
+                if n < 0:
+                    break
+                if fr.decode_frame(wire, rx, n, frame) != fr.DECODED:
+                    continue
+                cob = frame[fr.F_ID]
+                for i in range(3):
+                    if cob == TPDOS[i]:
+                        got |= 1 << i
+            if got == 7:
+                latency_ns[k] = native.now_ns(ts) - t0
+        cw = 0x06 if k < 20 else 0x07 if k < 40 else 0x0F
+        torque = round(torque_permille * math.sin(2.0 * math.pi * k * period_ns * 1e-9))
+        data[0] = cw
+        data[1] = 0
+        data[2] = torque & 0xFF
+        data[3] = (torque >> 8) & 0xFF
+        _send(fd, wire, addr, addr_len, out, data, RPDO1, 4)
+        if k % 10 == 0:
+            data[0] = 0x05
+            _send(fd, wire, addr, addr_len, out, data, MASTER_HEARTBEAT, 1)
+    return cycles
+
+
+@njit(cache=True, nogil=True)
+def request(
+    fd: int, wire: int, addr: np.ndarray, addr_len: int, pollfd: np.ndarray, count: int,
+    period_ns: int, cob: int, payload: np.ndarray, reply_cob: int, latency_ns: np.ndarray,
+) -> None:  # pragma: no cover - jitted
+    """``count`` requests (8 bytes on ``cob``), each timed to its answer on ``reply_cob``."""
+    rx = np.zeros(RX_BYTES, np.uint8)
+    out = np.zeros(rx.size, np.uint8)
+    frame = np.zeros(fr.FRAME_SIZE, np.int64)
+    ts = np.zeros(2, np.int64)
+    deadline = native.now_ns(ts)
+    for k in range(count):
+        deadline += period_ns
+        native.sleep_until_ns(ts, deadline)
+        t0 = native.now_ns(ts)
+        _send(fd, wire, addr, addr_len, out, payload, cob, 8)
+        latency_ns[k] = -1
+        while latency_ns[k] < 0:
+            left = t0 + period_ns - native.now_ns(ts)
+            if left <= 0 or not native.wait_readable_ns(pollfd, ts, left):
+                break
+            while True:
+                n = native.recv_bytes(fd, rx)
+                if n < 0:
+                    break
+                decoded = fr.decode_frame(wire, rx, n, frame) == fr.DECODED
+                if decoded and frame[fr.F_ID] == reply_cob:
+                    latency_ns[k] = native.now_ns(ts) - t0
+
+
+@njit(cache=True, nogil=True)
+def wait_for_bootup(
+    fd: int, wire: int, pollfd: np.ndarray, cob: int, timeout_ns: int
+) -> bool:  # pragma: no cover - jitted
+    """A boot-up message (``cob``, one byte 0), not a heartbeat."""
+    rx = np.zeros(RX_BYTES, np.uint8)
+    frame = np.zeros(fr.FRAME_SIZE, np.int64)
+    ts = np.zeros(2, np.int64)
+    end = native.now_ns(ts) + timeout_ns
+    while native.now_ns(ts) < end:
+        if not native.wait_readable_ns(pollfd, ts, end - native.now_ns(ts)):
+            continue
         while True:
-            msg = bus.recv(1.0)
-            if msg is not None and msg.arbitration_id == ECHO_REQUEST:
-                for n in range(replies):
-                    bus.send(can.Message(arbitration_id=ECHO_REPLY + n, data=msg.data,
-                                         is_extended_id=False))
-    except KeyboardInterrupt:
-        pass
-    finally:
-        bus.shutdown()
-
-
-def wait_for(bus: can.BusABC, cob_id: int, data: bytes | None, timeout_s: float) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        msg = bus.recv(0.2)
-        if msg is not None and msg.arbitration_id == cob_id and (
-            data is None or bytes(msg.data) == data
-        ):
-            return True
+            n = native.recv_bytes(fd, rx)
+            if n < 0:
+                break
+            if fr.decode_frame(wire, rx, n, frame) != fr.DECODED:
+                continue
+            if frame[fr.F_ID] == cob and frame[fr.F_DLC] == 1 and frame[fr.F_DATA] == 0:
+                return True
     return False
 
 
-def frame(cob_id: int, data: bytes) -> can.Message:
-    return can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
-
-
-def cycle(bus: can.BusABC, request: can.Message, expect: set[int], payload: bytes | None,
-          window_s: float) -> tuple[float | None, dict[int, bytes]]:
-    """Send ``request``, read until every COB-ID of ``expect`` came (with ``payload`` if
-    given): (latency in s or None, the frames)."""
-    got: dict[int, bytes] = {}
-    t_send = time.perf_counter()
-    bus.send(request)
-    end = t_send + window_s
-    t_last = t_send
-    while len(got) < len(expect):
-        left = end - time.perf_counter()
-        if left <= 0:
-            return None, got
-        msg = bus.recv(left)
-        if msg is None:
+@njit(cache=True, nogil=True)
+def echo(
+    fd: int, wire: int, addr: np.ndarray, addr_len: int, pollfd: np.ndarray, seconds: float
+) -> None:  # pragma: no cover - jitted
+    """The floor: each SYNC answered at once with three frames of the TPDOs' lengths."""
+    rx = np.zeros(RX_BYTES, np.uint8)
+    out = np.zeros(rx.size, np.uint8)
+    data = np.zeros(8, np.uint8)
+    frame = np.zeros(fr.FRAME_SIZE, np.int64)
+    ts = np.zeros(2, np.int64)
+    _send(fd, wire, addr, addr_len, out, data, SENSOR_BOOTUP, 1)  # "ready"
+    end = native.now_ns(ts) + int(seconds * 1e9)
+    while native.now_ns(ts) < end:
+        if not native.wait_readable_ns(pollfd, ts, 50_000_000):
             continue
-        cob = msg.arbitration_id
-        if cob in expect and cob not in got and (payload is None or bytes(msg.data) == payload):
-            got[cob] = bytes(msg.data)
-            t_last = time.perf_counter()
-    return t_last - t_send, got
-
-
-def pace(t_next: float) -> None:
-    delay = t_next - time.perf_counter()
-    if delay > 0:
-        time.sleep(delay)
-
-
-def measure_echo(bus: can.BusABC, replies: int, cycles: int, warmup: int,
-                 period_s: float) -> Run:
-    run = Run(f"udp_multicast echo, 1 frame in, {replies} out (baseline)")
-    expect = {ECHO_REPLY + n for n in range(replies)}
-    t_next = time.perf_counter()
-    for k in range(cycles + warmup):
-        t_next += period_s
-        pace(t_next)
-        payload = k.to_bytes(4, "little")
-        latency, _ = cycle(bus, frame(ECHO_REQUEST, payload), expect, payload,
-                           period_s + 0.002)
-        if k >= warmup:
-            if latency is None:
-                run.missing += 1
-            else:
-                run.latency_us.append(latency * 1e6)
-    return run
-
-
-def drive_to_operation_enabled(bus: can.BusABC) -> None:
-    """NMT start, then shutdown / switch on / enable operation by RPDO1 at SYNC."""
-    bus.send(frame(0x000, b"\x01\x00"))
-    time.sleep(0.05)
-    for controlword in (0x06, 0x07, 0x0F):
-        for _ in range(3):
-            bus.send(frame(RPDO1, controlword.to_bytes(2, "little") + b"\0\0"))
-            bus.send(frame(SYNC, b""))
-            time.sleep(0.01)
-
-
-def measure_sim(bus: can.BusABC, cycles: int, warmup: int, period_s: float,
-                torque_amplitude_permille: int) -> tuple[Run, int]:
-    run = Run("firmware_sim, SYNC in, last of 3 TPDOs out")
-    enabled = 0
-    sync = frame(SYNC, b"")
-    heartbeat = frame(MASTER_HEARTBEAT, b"\x05")
-    t_next = time.perf_counter()
-    for k in range(cycles + warmup):
-        t_next += period_s
-        pace(t_next)
-        latency, got = cycle(bus, sync, set(TPDOS), None, period_s + 0.002)
-        torque = round(torque_amplitude_permille * math.sin(2 * math.pi * k * period_s))
-        bus.send(frame(RPDO1, (0x0F).to_bytes(2, "little")
-                       + torque.to_bytes(2, "little", signed=True)))
-        if k % 10 == 0:
-            bus.send(heartbeat)
-        if k < warmup:
-            continue
-        if 0x181 in got and int.from_bytes(got[0x181][0:2], "little") & 0x6F == 0x27:
-            enabled += 1
-        if latency is None:
-            run.missing += 1
-        else:
-            run.latency_us.append(latency * 1e6)
-    return run, enabled
-
-
-def localnode_server(spec: BusSpec) -> None:
-    """The canopen-LocalNode prototype (see the module docstring)."""
-    import threading
-
-    import canopen
-
-    from kneectl.plant import advance, plant_vector
-
-    co: Any = canopen  # py.typed, but mostly untyped
-
-    cfg = load_config()
-    eds = ROOT / "firmware_sim" / "eds"
-    bus = open_bus(spec)
-    network = co.Network(bus)
-    network.connect()
-    drive = co.LocalNode(1, str(eds / "epos4.eds"))
-    sensor = co.LocalNode(2, str(eds / "angle_sensor.eds"))
-    for node in (drive, sensor):
-        network.add_node(node)
-        node.tpdo.read(from_od=True)
-        node.sdo[0x1017].raw = cfg.bus.heartbeat_period_ms
-        node.nmt.state = "PRE-OPERATIONAL"
-    pp = plant_vector(cfg, "none", drive_train=True)
-    state = np.zeros(2)
-    clock = {"t": time.monotonic()}
-    lock = threading.Lock()
-    per_rad = cfg.drive.encoder_counts_per_turn * cfg.drive.gear_ratio / (2 * math.pi)
-    units = cfg.sensor.resolution_counts_per_turn
-
-    def integrate() -> None:
-        now = time.monotonic()
-        steps = int((now - clock["t"]) / 1e-4)
-        if steps > 0:
-            advance(pp, state, 0.0, 1e-4, steps)
-            clock["t"] += steps * 1e-4
-
-    def on_sync(can_id: int, data: bytearray, timestamp: float) -> None:
-        with lock:
-            integrate()
-            tx1, tx2, s1 = drive.tpdo[1], drive.tpdo[2], sensor.tpdo[1]
-            tx1["Statusword"].raw = 0x0237
-            tx1["Position actual value"].raw = round(state[0] * per_rad)
-            tx1["Torque actual value"].raw = 0
-            tx2["Velocity actual value"].raw = round(state[1] * cfg.drive.gear_ratio * 9.549)
-            s1["Position value"].raw = math.floor(state[0] / (2 * math.pi) * units) % units
-            for pdo in (tx1, tx2, s1):
-                pdo.transmit()
-
-    network.subscribe(SYNC, on_sync)
-
-    def ticker() -> None:
         while True:
-            time.sleep(0.002)
-            with lock:
-                integrate()
+            n = native.recv_bytes(fd, rx)
+            if n < 0:
+                break
+            if fr.decode_frame(wire, rx, n, frame) == fr.DECODED and frame[fr.F_ID] == SYNC:
+                for i in range(3):
+                    _send(fd, wire, addr, addr_len, out, data, TPDOS[i], TPDO_BYTES[i])
 
-    threading.Thread(target=ticker, daemon=True).start()
-    network.send_message(0x700 + 2, b"\0")  # "booted" for wait_for()
-    try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
+
+# --- the responders ------------------------------------------------------------------------
+
+
+def python_path_tree(commit: str) -> Path:
+    """The source tree at ``commit`` (firmware_sim's Python cycle), unpacked once into out/."""
+    tree = ROOT / "out" / f"bench-python-path-{commit}"
+    if not (tree / "firmware_sim" / "runtime.py").exists():
+        shutil.rmtree(tree, ignore_errors=True)
+        tree.mkdir(parents=True)
+        archive = subprocess.run(
+            ["git", "-C", str(ROOT), "archive", commit, "firmware_sim", "kneectl", "etc"],
+            check=True, capture_output=True,
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    return tree
+
+
+def responder(name: str, spec: BusSpec, args: argparse.Namespace) -> subprocess.Popen[bytes]:
+    rt = [] if args.no_rt else ["--rt-priority", str(SIM_RT_PRIORITY)]
+    cwd, env = ROOT, dict(os.environ)
+    if name == "echo":
+        command = [sys.executable, __file__, "--echo-server", "--bus", str(spec)]
+    elif name == "python path":
+        cwd = python_path_tree(args.python_path_commit)
+        env["PYTHONPATH"] = str(cwd)  # its firmware_sim and kneectl, not this tree's
+        command = [sys.executable, "-m", "firmware_sim", "--bus", str(spec), *rt]
+    else:
+        wire = ["--no-wire-time"] if name == "compiled" else []
+        command = [sys.executable, "-m", "firmware_sim", "--bus", str(spec), *rt, *wire]
+    return subprocess.Popen(command, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+
+
+def percentiles(latency_ns: np.ndarray) -> dict[str, Any]:
+    """µs; a missing answer counts as infinitely late."""
+    values = np.where(latency_ns < 0, np.inf, latency_ns * 1e-3)
+    out: dict[str, Any] = {"samples": int(values.size), "missing": int(np.sum(latency_ns < 0))}
+    for label, q in (("median", 50), ("p90", 90), ("p99", 99), ("p99.9", 99.9)):
+        value = float(np.percentile(values, q))
+        out[f"{label}_us"] = round(value, 1) if math.isfinite(value) else None
+    finite = values[np.isfinite(values)]
+    out["max_us"] = round(float(finite.max()), 1) if finite.size else None
+    return out
+
+
+@cyclic
+def _timed_syncs(a: SimArrays, out: np.ndarray) -> None:  # pragma: no cover - jitted
+    for i in range(out.size):
+        t0 = cycle._clock(a)
+        cycle._on_sync(a, ROUTE_SYNC | (ROUTE_SYNC << 1), t0)
+        out[i] = cycle._clock(a) - t0
+        for k in range(a.queue.shape[0]):
+            a.queue[k].used = 0
+
+
+def in_process_sync_us(iterations: int = 20000) -> dict[str, float]:
+    """The compiled SYNC path's work without I/O: ``cycle._on_sync`` on an offline simulator
+    (physics to the SYNC's time, live objects, both nodes' TPDOs packed and queued, RPDOs
+    applied, the drive's tick), each call timed; the queue emptied between calls."""
+    sim = Simulator(load_config(), "A")
+    sim.boot()
+    for node in sim.nodes:  # OPERATIONAL: the TPDOs are packed
+        sim.link.command(cycle.COMMAND_NMT, node.index, 0, STATE_OPERATIONAL)
+    out = np.zeros(iterations, np.int64)
+    _timed_syncs(sim.arrays, out[:100])
+    _timed_syncs(sim.arrays, out)
+    sim.link.close()
+    return {"median_us": round(float(np.median(out)) * 1e-3, 3),
+            "p99_us": round(float(np.percentile(out, 99)) * 1e-3, 3)}
+
+
+def machine(spec: BusSpec) -> dict[str, Any]:
+    model = ""
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            model = line.split(":", 1)[1].strip()
+            break
+    return {"cpu": model or platform.processor(), "cpus": os.cpu_count(),
+            "kernel": platform.release(), "python": platform.python_version(), "bus": str(spec)}
+
+
+def measure(name: str, sock: native.BusSocket, spec: BusSpec, args: argparse.Namespace,
+            torque_permille: int) -> dict[str, Any]:
+    rx = np.zeros(RX_BYTES, np.uint8)
+    while native.recv_bytes(sock.fd, rx) >= 0:  # what the last responder sent
         pass
-    finally:
-        network.disconnect()
-
-
-def measure_sdo(bus: can.BusABC, node_id: int, requests: int, period_s: float) -> Run:
-    run = Run(f"SDO expedited upload 0x1000 round trip, node {node_id}")
-    request = frame(0x600 + node_id, bytes([0x40, 0x00, 0x10, 0, 0, 0, 0, 0]))
-    t_next = time.perf_counter()
-    for _ in range(requests):
-        t_next += period_s
-        pace(t_next)
-        latency, _ = cycle(bus, request, {0x580 + node_id}, None, 0.5)
-        if latency is None:
-            run.missing += 1
-        else:
-            run.latency_us.append(latency * 1e6)
-    return run
-
-
-def run_localnode(bus: can.BusABC, spec: BusSpec, args: argparse.Namespace) -> list[Run]:
-    proc = subprocess.Popen([sys.executable, __file__, "--localnode-server", "--bus", str(spec)],
-                            cwd=ROOT)
+    proc = responder(name, spec, args)
     try:
-        if not wait_for(bus, 0x702, b"\0", 60):
-            raise SystemExit("the canopen LocalNode prototype did not come up")
-        bus.send(frame(0x000, b"\x01\x00"))
-        time.sleep(0.1)
-        run, _ = measure_sim(bus, args.cycles, args.warmup, args.period_s, 0)
-        run.name = "canopen LocalNode prototype, SYNC in, last of 3 TPDOs out"
-        sdo = measure_sdo(bus, 1, args.sdo_requests, 0.002)
-        sdo.name += " (canopen LocalNode SdoServer)"
-        return [run, sdo]
+        if not wait_for_bootup(sock.fd, sock.wire, sock.pollfd, SENSOR_BOOTUP, 120_000_000_000):
+            raise SystemExit(f"{name}: no boot-up in 120 s")
+        time.sleep(0.3)  # both nodes' boot-up
+        nmt = np.zeros(8, np.uint8)
+        nmt[0] = 0x01  # NMT start, all nodes
+        out = np.zeros(RX_BYTES, np.uint8)
+        _send(sock.fd, sock.wire, sock.addr, sock.addr_len, out, nmt, 0x000, 2)
+        time.sleep(0.05)
+        period_ns = round(args.period_s * 1e9)
+        latency = np.zeros(args.cycles + args.warmup, np.int64)
+        master(sock.fd, sock.wire, sock.addr, sock.addr_len, sock.pollfd, latency.size,
+               period_ns, round(args.window_s * 1e9), torque_permille, latency)
+        result = {"name": name, **percentiles(latency[args.warmup:])}
+        if name != "echo":
+            upload = np.array([0x40, 0x00, 0x10, 0, 0, 0, 0, 0], np.uint8)  # 0x1000:00
+            sdo = np.zeros(args.sdo_requests, np.int64)
+            request(sock.fd, sock.wire, sock.addr, sock.addr_len, sock.pollfd, sdo.size,
+                    5_000_000, SDO_REQUEST, upload, SDO_RESPONSE, sdo)
+            result["sdo"] = percentiles(sdo)
+        return result
     finally:
         proc.terminate()
-        proc.wait(10)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
 
 
-def measure_in_process(iterations: int = 20000) -> dict[str, float]:
-    """The simulator's own work per SYNC, without the bus: ``Simulator._on_sync`` (physics,
-    3 TPDOs packed, RPDOs applied, drive tick) with a bus whose send does nothing, and
-    python-can's udp_multicast ``send`` of one frame."""
-    from firmware_sim.runtime import Simulator
-
-    class NullBus:
-        def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            pass
-
-    sim = Simulator(load_config(), "none")
-    sim.attach(NullBus())  # type: ignore[arg-type]
-    now = time.monotonic()
-    for node in sim.nodes:
-        node.boot(now)
-    sim._on_nmt(0, b"\x01\x00", now)
-    samples = []
-    for _ in range(iterations):
-        t = time.perf_counter()
-        sim._on_sync(SYNC, b"", time.monotonic())
-        samples.append(time.perf_counter() - t)
-    spec = parse_bus_spec(f"udp_multicast:{fresh_group()}")
-    bus = open_bus(spec)
-    msg = frame(0x181, bytes(8))
-    sends = []
-    for _ in range(iterations // 4):
-        t = time.perf_counter()
-        bus.send(msg)
-        sends.append(time.perf_counter() - t)
-    bus.shutdown()
-    a, b = np.asarray(samples) * 1e6, np.asarray(sends) * 1e6
-    return {
-        "sync_path_median_us": round(float(np.median(a)), 1),
-        "sync_path_p99_us": round(float(np.percentile(a, 99)), 1),
-        "udp_send_median_us": round(float(np.median(b)), 1),
-        "udp_send_p99_us": round(float(np.percentile(b, 99)), 1),
-    }
+def pooled(runs: list[dict[str, Any]], name: str) -> dict[str, Any]:
+    mine = [r for r in runs if r["name"] == name]
+    return {"name": name, "rounds": len(mine),
+            "p99_us": [r["p99_us"] for r in mine], "median_us": [r["median_us"] for r in mine],
+            "missing": sum(r["missing"] for r in mine)}
 
 
-def machine() -> dict[str, Any]:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": model or platform.processor(),
-        "cpus": os.cpu_count(),
-        "kernel": platform.release(),
-        "python": platform.python_version(),
-        "python_can": can.__version__,
-        "loadavg_start": os.getloadavg(),
-    }
+def verdict(runs: list[dict[str, Any]], wire_us: float) -> dict[str, Any]:
+    """The issue's goals, round by round (each round's responders saw the same load)."""
+    rounds = []
+    for k in range(max(r["round"] for r in runs) + 1):
+        by = {r["name"]: r for r in runs if r["round"] == k}
+        floor, old = by["echo"]["p99_us"], by["python path"]["p99_us"]
+        row: dict[str, Any] = {"round": k + 1}
+        for name, minus in (("compiled", 0.0), ("compiled + wire", wire_us)):
+            p99 = by[name]["p99_us"]
+            if None in (floor, old, p99):
+                row[name] = None
+                continue
+            own = p99 - minus
+            row[name] = {"p99_us": p99, "p99_minus_wire_us": round(own, 1),
+                         "vs_echo": round(own / floor, 2), "vs_python_path": round(own / old, 2),
+                         "goal_met": own <= 1.2 * floor and own <= old / 3.0}
+        rounds.append(row)
+    return {"wire_time_us": wire_us, "rounds": rounds}
 
 
-def run_echo(bus: can.BusABC, spec: BusSpec, replies: int, args: argparse.Namespace,
-             label: str) -> Run:
-    echo = subprocess.Popen([sys.executable, __file__, "--echo-server", str(replies),
-                             "--bus", str(spec)])
-    try:
-        if not wait_for(bus, ECHO_REPLY, b"ready", 30):
-            raise SystemExit("echo server did not come up")
-        run = measure_echo(bus, replies, args.cycles, args.warmup, args.period_s)
-        run.name += f", {label}"
-        return run
-    finally:
-        echo.terminate()
-        echo.wait(10)
-
-
-def run_sim(bus: can.BusABC, spec: BusSpec, args: argparse.Namespace) -> tuple[list[Run], int]:
-    cfg = load_config()
-    sim = subprocess.Popen([sys.executable, "-m", "firmware_sim", "--bus", str(spec),
-                            *args.sim_arg], cwd=ROOT)
-    try:
-        if not wait_for(bus, 0x702, b"\0", 60):
-            raise SystemExit("firmware_sim did not boot")
-        drive_to_operation_enabled(bus)
-        amplitude = round(args.torque_nm / cfg.drive.joint_torque_per_permille_nm)
-        run, enabled = measure_sim(bus, args.cycles, args.warmup, args.period_s, amplitude)
-        sdo = measure_sdo(bus, 1, args.sdo_requests, 0.002)  # SYNC stopped: SDO alone
-        sdo.name += " (firmware_sim)"
-        return [run, sdo], enabled
-    finally:
-        sim.terminate()
-        sim.wait(10)
-
-
-SHORT_NAMES = {
-    "udp_multicast echo, 1 frame in, 1 out (baseline), before": "echo 1→1, before",
-    "udp_multicast echo, 1 frame in, 3 out (baseline), before": "echo 1→3, before",
-    "firmware_sim, SYNC in, last of 3 TPDOs out": "**firmware_sim SYNC → last TPDO**",
-    "SDO expedited upload 0x1000 round trip, node 1 (firmware_sim)":
-        "SDO upload round trip, firmware_sim",
-    "canopen LocalNode prototype, SYNC in, last of 3 TPDOs out":
-        "canopen LocalNode prototype SYNC → last TPDO",
-    "SDO expedited upload 0x1000 round trip, node 1 (canopen LocalNode SdoServer)":
-        "SDO upload round trip, canopen LocalNode",
-    "udp_multicast echo, 1 frame in, 1 out (baseline), after": "echo 1→1, after",
-    "udp_multicast echo, 1 frame in, 3 out (baseline), after": "echo 1→3, after",
-}
-
-
-def markdown_table(paths: list[Path]) -> str:
-    """The docs/benchmarks.md tables from the --json files of several runs."""
-    runs = [json.loads(path.read_text()) for path in paths]
-    out = ["| run | load average (1 min) at start | in-process SYNC path, median / p99 µs |",
-           "|---|---|---|"]
-    for i, r in enumerate(runs, 1):
-        ip = r["in_process"]
-        out.append(f"| {i} | {r['machine']['loadavg_start'][0]:.2f} | "
-                   f"{ip['sync_path_median_us']} / {ip['sync_path_p99_us']} |")
-    out += ["", "µs, median / p99 (p99.9) per run; missing: no answer within the period + 2 ms, "
-            "all runs:", "",
-            "| measurement | " + " | ".join(f"run {i}" for i in range(1, len(runs) + 1))
-            + " | missing |", "|---|" + "---|" * (len(runs) + 1)]
-    for entry in runs[0]["runs"]:
-        name = entry["name"]
-        cells, missing = [], 0
-        for r in runs:
-            x = next(y for y in r["runs"] if y["name"] == name)
-            cells.append(f"{x['median_us']:.0f} / {x['p99_us']:.0f} ({x['p99.9_us']:.0f})")
-            missing += x["missing"]
-        out.append(f"| {SHORT_NAMES.get(name, name)} | " + " | ".join(cells) + f" | {missing} |")
-    m = runs[0]["machine"]
-    out += ["", f"Samples per run: {runs[0]['cycles']} SYNC cycles at {runs[0]['period_s']} s "
-            f"(after {runs[0]['warmup']} warm-up cycles), 500 SDO requests. Machine: {m['cpu']}, "
-            f"{m['cpus']} vCPUs, Linux {m['kernel']}, Python {m['python']}, "
-            f"python-can {m['python_can']}."]
+def markdown(paths: list[Path]) -> str:
+    out = []
+    for path in paths:
+        r = json.loads(path.read_text())
+        out.append(f"`{r['command']}`, load average {r['loadavg_start'][0]:.2f} / "
+                   f"{r['loadavg_end'][0]:.2f} (start / end, 1 min); SYNC path in-process "
+                   f"{r['in_process']['median_us']} / {r['in_process']['p99_us']} µs "
+                   "(median / p99)\n")
+        out.append("| round | responder | median µs | p99 µs | p99.9 µs | max µs | missing "
+                   "| SDO upload median / p99 µs |")
+        out.append("|---|---|---|---|---|---|---|---|")
+        for x in r["runs"]:
+            sdo = x.get("sdo")
+            sdo_text = f"{sdo['median_us']} / {sdo['p99_us']}" if sdo else ""
+            out.append(f"| {x['round'] + 1} | {x['name']} | {x['median_us']} | {x['p99_us']} | "
+                       f"{x['p99.9_us']} | {x['max_us']} | {x['missing']} | {sdo_text} |")
+        out.append("")
+        out.append(f"wire time of SYNC + 3 TPDOs: {r['verdict']['wire_time_us']} µs\n")
+        out.append("| round | compiled p99 / echo | / Python path | compiled + wire, p99 minus "
+                   "the wire time / echo | / Python path | goals met |")
+        out.append("|---|---|---|---|---|---|")
+        for v in r["verdict"]["rounds"]:
+            a, b = v["compiled"], v["compiled + wire"]
+            met = bool(a and b and a["goal_met"] and b["goal_met"])
+            out.append(f"| {v['round']} | {a and a['vs_echo']} | {a and a['vs_python_path']} | "
+                       f"{b and b['vs_echo']} | {b and b['vs_python_path']} | "
+                       f"{'yes' if met else 'no'} |")
+        out.append("")
     return "\n".join(out)
 
 
@@ -439,58 +391,65 @@ def main() -> int:
     p = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--cycles", type=int, default=5000)
     p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--period-s", type=float, default=0.001)
-    p.add_argument("--bus", help="INTERFACE:CHANNEL (default: a fresh udp_multicast group)")
+    p.add_argument("--window-s", type=float, default=0.0009,
+                   help="an answer later than this after its SYNC is missing")
     p.add_argument("--torque-nm", type=float, default=10.0, help="amplitude of the torque sine")
+    p.add_argument("--sdo-requests", type=int, default=300)
+    p.add_argument("--python-path-commit", default=PYTHON_PATH_COMMIT)
+    p.add_argument("--no-rt", action="store_true",
+                   help="the master and the simulators under normal scheduling")
     p.add_argument("--json", type=Path, help="write the figures here")
-    p.add_argument("--sdo-requests", type=int, default=500)
-    p.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
-                   help="an extra firmware-sim argument, e.g. --sim-arg=--rt-priority=50")
-    p.add_argument("--master-rt-priority", type=int, default=0,
-                   help="SCHED_FIFO priority of this master (0: normal scheduling)")
-    p.add_argument("--localnode", action="store_true",
-                   help="also measure the canopen LocalNode prototype")
     p.add_argument("--table", type=Path, nargs="+", metavar="JSON",
-                   help="print the markdown tables of these --json results and exit")
-    p.add_argument("--echo-server", type=int, metavar="REPLIES", help=argparse.SUPPRESS)
-    p.add_argument("--localnode-server", action="store_true", help=argparse.SUPPRESS)
+                   help="print the docs/benchmarks.md tables of these --json files and exit")
+    p.add_argument("--bus", help=argparse.SUPPRESS)
+    p.add_argument("--echo-server", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.table:
-        print(markdown_table(args.table))
+        print(markdown(args.table))
         return 0
-    spec = parse_bus_spec(args.bus or f"udp_multicast:{fresh_group()}")
+    pid = os.getpid() & 0xFFFF
+    spec = parse_bus(args.bus or f"udp_multicast:239.205.{pid >> 8}.{pid & 0xFF}")
+    sock = native.open_bus_socket(spec)
     if args.echo_server:
-        echo_server(spec, args.echo_server)
+        if not args.no_rt:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(SIM_RT_PRIORITY))
+        echo(sock.fd, sock.wire, sock.addr, sock.addr_len, sock.pollfd, 3600.0)
         return 0
-    if args.localnode_server:
-        localnode_server(spec)
-        return 0
-
-    if args.master_rt_priority:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.master_rt_priority))
-    info = machine()
-    in_process = measure_in_process()
-    bus = open_bus(spec)
-    try:
-        runs = [run_echo(bus, spec, 1, args, "before"), run_echo(bus, spec, 3, args, "before")]
-        sim_runs, enabled = run_sim(bus, spec, args)
-        runs += sim_runs
-        if args.localnode:
-            runs += run_localnode(bus, spec, args)
-        runs += [run_echo(bus, spec, 1, args, "after"), run_echo(bus, spec, 3, args, "after")]
-    finally:
-        bus.shutdown()
-    info["loadavg_end"] = os.getloadavg()
+    cfg = load_config()
+    python_path_tree(args.python_path_commit)
+    loadavg_start = os.getloadavg()
+    in_process = in_process_sync_us()
+    if not args.no_rt:
+        native.set_timer_slack_ns(1)
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(MASTER_RT_PRIORITY))
+        except PermissionError:
+            print("warning: no SCHED_FIFO for the master", file=sys.stderr)
+    torque = round(args.torque_nm / cfg.drive.joint_torque_per_permille_nm)
+    names = ("echo", "python path", "compiled", "compiled + wire")
+    runs = []
+    for k in range(args.rounds):
+        for name in names:
+            result = measure(name, sock, spec, args, torque)
+            result["round"] = k
+            runs.append(result)
+            print(json.dumps(result), file=sys.stderr)
+    wire_us = cycle_wire_ns(cfg.bus.bitrate, (0, *TPDO_BYTES)) * 1e-3
     result = {
         "command": " ".join(["python", "tools/bench_sim_latency.py", *sys.argv[1:]]),
-        "bus": str(spec),
+        "machine": machine(spec),
+        "loadavg_start": loadavg_start,
+        "loadavg_end": os.getloadavg(),
         "period_s": args.period_s,
         "cycles": args.cycles,
         "warmup": args.warmup,
-        "machine": info,
-        "sim_cycles_in_operation_enabled": enabled,
+        "python_path_commit": args.python_path_commit,
         "in_process": in_process,
-        "runs": [r.summary() for r in runs],
+        "runs": runs,
+        "pooled": [pooled(runs, name) for name in names],
+        "verdict": verdict(runs, wire_us),
     }
     print(json.dumps(result, indent=2, ensure_ascii=False))
     if args.json:
