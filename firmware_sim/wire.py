@@ -6,12 +6,11 @@ a tenth of a millisecond per frame, and a cycle's SYNC, three TPDOs and RPDO1 ta
 through this model (on by default; ``firmware-sim --no-wire-time`` turns it off):
 
 * a frame's time on the wire is its **worst-case bit count** at ``bus.bitrate``: 55 + 10·n
-  bits for a standard frame with n data bytes, 80 + 10·n for an extended one (BRIEF §3:
-  44 + 8n bits of frame and 3 of interframe space, and a stuff bit after every 4 bits
-  of the 34 + 8n that are stuffed, the most stuffing can add). Worst case rather than the
-  stuffing the data actually needs: it is the bound a bus's timing is designed against,
-  it does not depend on the data, and it makes the cycle's wire time a constant the
-  tests and the benchmark can subtract (``cycle_wire_ns``);
+  bits for a standard frame with n data bytes, 80 + 10·n for an extended one
+  (kneectl/bus/timing.py, BRIEF §3). Worst case rather than the stuffing the data actually
+  needs: it is the bound a bus's timing is designed against, it does not depend on the
+  data, and it makes the cycle's wire time a constant the config check, the tests and the
+  benchmark can use (``cycle_wire_ns``);
 * the bus is free again when the last frame's bits end (``bus_free_ns``); every frame heard
   (received from another node: SYNC, RPDOs, heartbeats, anything) occupies it from when it
   arrived, after the frame before it;
@@ -29,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from firmware_sim.layout import NEVER_NS, QUEUE_ROWS, cyclic
+from kneectl.bus.timing import BITS_PER_BYTE, EXTENDED_BITS, STANDARD_BITS
 
 __all__ = [
     "cycle_wire_ns",
@@ -41,14 +41,12 @@ __all__ = [
     "wake_ns",
 ]
 
-STANDARD_BITS = 55  # a standard frame without data, worst-case stuffing, interframe space
-EXTENDED_BITS = 80
-BITS_PER_BYTE = 10  # 8 data bits and the 2 stuff bits they may add
 CAN_SFF_MASK = 0x7FF
 
 
 @cyclic
 def frame_bits(dlc: int, extended: bool) -> int:  # pragma: no cover - jitted
+    """kneectl.bus.timing.frame_bits, for the cycle."""
     n = min(max(dlc, 0), 8)
     return (EXTENDED_BITS if extended else STANDARD_BITS) + BITS_PER_BYTE * n
 

@@ -20,6 +20,8 @@ from typing import Any, TypeVar
 
 import yaml
 
+from kneectl.bus.timing import cycle_answer_wire_s
+
 __all__ = [
     "BusConfig",
     "Check",
@@ -427,6 +429,14 @@ class Config:
                 "daemon.rx_window_s",
                 f"must be shorter than the loop period ({period_s:g} s): the cycle needs time "
                 "after the window to compute and send",
+            )
+        answer_s = cycle_answer_wire_s(self.bus.bitrate)
+        if self.daemon.rx_window_s <= answer_s:
+            raise ConfigError(
+                "daemon.rx_window_s",
+                f"must be longer than the SYNC and the cycle's TPDOs take on the wire at "
+                f"bus.bitrate ({answer_s * 1e6:.0f} µs, worst-case bit stuffing: "
+                "kneectl/bus/timing.py): a shorter window ends before they can all be in",
             )
         if self.daemon.drive_heartbeat_consumer_ms <= self.bus.heartbeat_period_ms:
             raise ConfigError(

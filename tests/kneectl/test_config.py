@@ -150,6 +150,13 @@ def test_top_level_not_a_mapping() -> None:
         ),
         ("controller.tau2_s", 0.0005, r"controller\.tau2_s: must be at least the loop period"),
         ("limits.torque_max_nm", 500.0, r"limits\.torque_max_nm: exceeds what the drive can give"),
+        # a window shorter than the SYNC and three TPDOs take at 1 Mbit/s (380 µs)
+        (
+            "daemon.rx_window_s",
+            0.00037,
+            r"daemon\.rx_window_s: must be longer than .* on the wire at bus\.bitrate \(380 µs",
+        ),
+        ("bus.bitrate", 250000, r"daemon\.rx_window_s: .* bus\.bitrate \(1520 µs"),
     ],
 )
 def test_bad_value_is_refused_with_its_key_path(path: str, value: object, message: str) -> None:

@@ -1,0 +1,112 @@
+"""The CAN wire model (firmware_sim/wire.py, kneectl/bus/timing.py): frame times, one frame
+on the bus at a time, arbitration by COB-ID; the stage on plain arrays, then the cycle."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from firmware_sim import wire
+from firmware_sim.layout import CYCLE_DT, KIND_PDO, NEVER_NS, QUEUE_DT, QUEUE_ROWS
+from kneectl.bus.timing import cycle_answer_wire_s, frame_bits
+from tests.firmware_sim.rig import SYNC, Rig
+
+US = 1000  # ns
+
+
+def test_worst_case_frame_bits_and_the_cycle_of_the_brief() -> None:
+    assert [frame_bits(n) for n in (0, 1, 4, 8)] == [55, 65, 95, 135]
+    assert frame_bits(8, extended=True) == 160
+    # BRIEF §3: SYNC, RPDO1, TPDO1, TPDO2, sensor TPDO1 = 475 µs per cycle at 1 Mbit/s
+    bits = sum(frame_bits(n) for n in (0, 4, 8, 4, 4))
+    assert bits / 1_000_000 == pytest.approx(475e-6)
+    assert cycle_answer_wire_s(1_000_000) == pytest.approx(380e-6)
+
+
+class Bus:
+    """The model's arrays, as the cycle holds them, at 1 Mbit/s."""
+
+    def __init__(self, model: bool = True) -> None:
+        self.cycle = np.zeros(1, CYCLE_DT)
+        self.cycle[0]["bitrate"] = 1_000_000
+        self.cycle[0]["wire_model"] = int(model)
+        self.cycle[0]["active"] = -1
+        self.queue = np.zeros(QUEUE_ROWS, QUEUE_DT)
+
+    def queue_frame(self, cob: int, dlc: int, ready_ns: int) -> None:
+        assert wire.enqueue(self.cycle, self.queue, 0, KIND_PDO, cob, dlc, 0, ready_ns)
+
+    def drain(self, start_ns: int) -> list[tuple[int, int]]:
+        """(COB-ID, time handed to the socket) of every queued frame, waking when asked."""
+        out = []
+        now = start_ns
+        while any(self.queue["used"]):
+            row = wire.due(self.cycle, self.queue, now)
+            if row >= 0:
+                out.append((int(self.queue[row]["cob"]), now))
+                self.queue[row]["used"] = 0
+                continue
+            wake = wire.wake_ns(self.cycle, self.queue)
+            assert now < wake < NEVER_NS
+            now = wake
+        return out
+
+
+def test_a_sync_answered_leaves_in_cob_id_order_each_after_its_bit_time() -> None:
+    bus = Bus()
+    wire.heard(bus.cycle, 0, 0, False)  # the SYNC arrived at t = 0: 55 µs on the wire
+    for cob, dlc in ((0x281, 4), (0x181, 8), (0x182, 4)):  # queued by the nodes in this order
+        bus.queue_frame(cob, dlc, 10 * US)
+    assert bus.drain(10 * US) == [(0x181, 190 * US), (0x182, 285 * US), (0x281, 380 * US)]
+    assert bus.cycle[0]["bus_busy_ns"] == 380 * US
+
+
+def test_a_frame_heard_meanwhile_takes_the_bus_after_the_one_on_it() -> None:
+    bus = Bus()
+    bus.queue_frame(0x181, 8, 0)
+    assert wire.due(bus.cycle, bus.queue, 0) == -1  # on the wire until 135 µs
+    wire.heard(bus.cycle, 50 * US, 4, False)  # RPDO1 from the master, sent meanwhile
+    bus.queue_frame(0x182, 4, 60 * US)
+    assert bus.drain(60 * US) == [(0x181, 135 * US), (0x182, 325 * US)]  # 135 + 95 + 95
+
+
+def test_a_late_cycle_sends_at_once_on_the_times_the_bus_would_have_had() -> None:
+    bus = Bus()
+    wire.heard(bus.cycle, 0, 0, False)
+    bus.queue_frame(0x181, 8, 0)
+    bus.queue_frame(0x182, 4, 0)
+    # the process was stopped for a millisecond: both are overdue, nothing waits more
+    assert bus.drain(1000 * US) == [(0x181, 1000 * US), (0x182, 1000 * US)]
+    assert bus.cycle[0]["bus_free_ns"] == 285 * US
+
+
+def test_a_delayed_frame_does_not_hold_up_a_ready_one() -> None:
+    bus = Bus()
+    bus.queue_frame(0x181, 8, 30_000 * US)  # a TPDO delayed by fault injection
+    bus.queue_frame(0x701, 1, 0)  # a heartbeat, ready now
+    assert bus.drain(0) == [(0x701, 65 * US), (0x181, 30_135 * US)]
+
+
+def test_without_the_model_frames_leave_at_once_lowest_cob_id_first() -> None:
+    bus = Bus(model=False)
+    for cob in (0x281, 0x181, 0x182):
+        bus.queue_frame(cob, 8, 0)
+    assert bus.drain(5 * US) == [(0x181, 5 * US), (0x182, 5 * US), (0x281, 5 * US)]
+    assert bus.cycle[0]["bus_busy_ns"] == 3 * 135 * US  # still counted for the bus load
+
+
+@pytest.mark.parametrize("wire_time", [True, False])
+def test_the_cycle_answers_a_sync_no_sooner_than_the_wire_allows(wire_time: bool) -> None:
+    with Rig(wire_time=wire_time) as rig:
+        answers = []
+        for _ in range(5):
+            rig.send(SYNC)
+            t0 = time.perf_counter()
+            sent = rig.step()
+            answers.append((time.perf_counter() - t0, [s.cob_id for s in sent]))
+        for took_s, cobs in answers:
+            assert cobs == [0x181, 0x182, 0x281]
+            if wire_time:  # a lower bound: no earlier than the bits take
+                assert took_s >= cycle_answer_wire_s(1_000_000)
