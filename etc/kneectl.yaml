@@ -70,6 +70,7 @@ loop:
 bus:                            # BRIEF §3
   interface: udp_multicast      # socketcan on the exoskeleton (channel can0)
   channel: 239.74.163.1
+  bitrate: 1000000              # as can0 is set (systemd/80-can0.network): the wire time of frames
   drive_node_id: 1
   sensor_node_id: 2
   master_node_id: 0x7F

@@ -23,6 +23,7 @@ import yaml
 from kneectl.bus.timing import cycle_answer_wire_s
 
 __all__ = [
+    "BENCH_PROFILE",
     "BusConfig",
     "Check",
     "Config",
@@ -55,8 +56,10 @@ __all__ = [
     "one_of",
     "parse_config",
     "parse_document",
+    "profile_changes",
     "read_document",
     "required",
+    "resolve_profile",
 ]
 
 
@@ -263,6 +266,9 @@ class BusConfig:
 
     interface: str = required(one_of("socketcan", "udp_multicast", "virtual"))
     channel: str = required()
+    # bit/s, as the interface is set (systemd/80-can0.network): the receive window is
+    # checked against the cycle's wire time at it, and firmware_sim's wire model uses it
+    bitrate: int = required(gt(0))
     drive_node_id: int = required(between(1, 127))
     sensor_node_id: int = required(between(1, 127))
     master_node_id: int = required(between(1, 127))
@@ -573,7 +579,16 @@ def _join(path: str, name: str) -> str:
 
 
 def parse_document(text: str, cls: type[T], source: str = "<string>") -> T:
-    """Parse a YAML document into ``cls``. Raises ConfigError naming what is wrong."""
+    """Parse a YAML document into ``cls``. Raises ConfigError naming what is wrong. A
+    document with ``extends: FILE`` is a profile (see :func:`resolve_profile`)."""
+    data = _yaml(text, source)
+    try:
+        return build(cls, resolve_profile(data, source), "")
+    except ConfigError as exc:
+        raise ConfigError(exc.key_path, exc.problem, exc.source or source) from None
+
+
+def _yaml(text: str, source: str) -> Any:
     try:
         data = yaml.safe_load(text)
     except yaml.MarkedYAMLError as exc:
@@ -584,10 +599,63 @@ def parse_document(text: str, cls: type[T], source: str = "<string>") -> T:
         raise ConfigError("", f"YAML error: {' '.join(str(exc).split())}", source) from None
     if data is None:
         raise ConfigError("", "the file is empty", source)
-    try:
-        return build(cls, data, "")
-    except ConfigError as exc:
-        raise ConfigError(exc.key_path, exc.problem, source) from None
+    return data
+
+
+EXTENDS = "extends"
+
+
+def resolve_profile(data: Any, source: str, seen: tuple[str, ...] = ()) -> Any:
+    """A profile is a document that names another (``extends: kneectl.yaml``, relative to the
+    profile's own directory) and gives only the keys it changes, in the same sections;
+    everything else is the base's, so the two cannot drift apart. A key the base does not
+    have is refused (a profile changes values, it adds no keys). The result is checked like
+    any document. A document without ``extends`` is returned as it is."""
+    if not isinstance(data, Mapping) or EXTENDS not in data:
+        return data
+    name = data[EXTENDS]
+    if not isinstance(name, str) or not name:
+        raise ConfigError(EXTENDS, f"expected the base file's name, got {_describe(name)}", source)
+    base_path = Path(source).parent / name if source != "<string>" else Path(name)
+    base_source = str(base_path)
+    if base_source in seen or base_source == source:
+        raise ConfigError(EXTENDS, f"{name} extends itself (through {', '.join(seen)})", source)
+    base = _yaml(read_document(base_path, "base"), base_source)
+    base = resolve_profile(base, base_source, (*seen, source))
+    changes = {k: v for k, v in data.items() if k != EXTENDS}
+    return _overlay(base, changes, "", source)
+
+
+def _overlay(base: Any, changes: Mapping[str, Any], path: str, source: str) -> dict[str, Any]:
+    if not isinstance(base, Mapping):
+        raise ConfigError(path, "is a value in the base file, not a section", source)
+    merged = dict(base)
+    for key, value in changes.items():
+        key_path = _join(path, str(key))
+        if key not in base:
+            raise ConfigError(key_path, "not in the base file (a profile only changes keys)",
+                              source)
+        if isinstance(value, Mapping) and isinstance(base[key], Mapping):
+            merged[key] = _overlay(base[key], value, key_path, source)
+        else:
+            merged[key] = value
+    return merged
+
+
+def profile_changes(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The keys a profile changes (dotted paths) and their values, for reports."""
+    data = _yaml(read_document(Path(path), "config"), str(path))
+    out: dict[str, Any] = {}
+
+    def walk(node: Mapping[str, Any], prefix: str) -> None:
+        for key, value in node.items():
+            if isinstance(value, Mapping):
+                walk(value, _join(prefix, str(key)))
+            elif key != EXTENDS or prefix:
+                out[_join(prefix, str(key))] = value
+
+    walk(data, "")
+    return out
 
 
 def read_document(file: Path, what: str) -> str:
@@ -623,6 +691,10 @@ def load_config(path: str | os.PathLike[str] | None = None) -> Config:
 
 SOURCE_TREE_CONFIG = Path(__file__).resolve().parent.parent / "etc" / "kneectl.yaml"
 SYSTEM_CONFIG = Path("/etc/kneectl/kneectl.yaml")
+# etc/kneectl.yaml with the tolerances of a machine without a real-time kernel: for
+# `kneectl demo`, the tests and the tools, and for running firmware-sim and `kneectl run` by
+# hand on such a machine (README)
+BENCH_PROFILE = SOURCE_TREE_CONFIG.parent / "kneectl-bench.yaml"
 
 
 def default_path(env_var: str, system: Path, source_tree: Path) -> Path:
@@ -639,10 +711,11 @@ def default_config_path() -> Path:
 
 
 def edited_yaml(source: str | os.PathLike[str], edits: Mapping[str, Any]) -> str:
-    """The YAML of a config file with dotted-path keys set, e.g. {"loop.period_s": 0.002},
-    for the tools and tests that run the daemon with a few settings changed. The result is
-    checked like any config when it is loaded."""
-    data = yaml.safe_load(Path(source).read_text(encoding="utf-8"))
+    """The YAML of a config file (a profile resolved onto its base) with dotted-path keys
+    set, e.g. {"loop.period_s": 0.002}, for the tools and tests that run the daemon with a
+    few settings changed. The result is one file, checked like any config when loaded."""
+    path = Path(source)
+    data = resolve_profile(_yaml(read_document(path, "config"), str(path)), str(path))
     for dotted, value in edits.items():
         *parents, leaf = dotted.split(".")
         node = data

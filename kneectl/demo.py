@@ -26,24 +26,6 @@ __all__ = ["register"]
 
 START_TIMEOUT_S = 120.0
 
-# This machine (and CI's) is a shared VM without a real-time kernel: measured with the bare
-# reference loop of tools/bench_loop.py, the hypervisor stops even a SCHED_FIFO thread for
-# up to 5.5 ms in 30 s, and firmware_sim's TPDOs went missing for 3 or more cycles in a row
-# six times a minute (docs/benchmarks.md); the longest stalls seen were ~80 ms (the 1-hour
-# soak, docs/reliability.md) and 55 ms of the daemon's loop in a CI run, which faulted a
-# gait test at the 50 overruns in a row this once allowed. On it, the demo, the integration
-# tests and the benchmarks tolerate stalls of this length: 150 overruns in a row (150 ms)
-# stays below the drive's 200 ms heartbeat consumer time, so a stall the daemon rides
-# through the drive rides through too, and a longer one faults both (at 1 kHz). The safety
-# rows themselves are tested at the exoskeleton's values with injected faults.
-# etc/kneectl.yaml keeps the exoskeleton's.
-NON_REALTIME_EDITS: dict[str, object] = {
-    "limits.pdo_missing_cycles": 25,
-    "limits.overruns_in_row": 150,
-    "limits.heartbeat_lost_periods": 10,
-    "daemon.drive_heartbeat_consumer_ms": 200,
-}
-
 
 def _spawn(stack: ExitStack, argv: list[str], log: Path) -> subprocess.Popen[bytes]:
     out = stack.enter_context(log.open("wb"))
@@ -72,10 +54,12 @@ def _wait(client: Client, done: Any, timeout_s: float) -> dict[str, Any]:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from kneectl.config import default_config_path, edited_yaml, load_config
+    from kneectl.config import BENCH_PROFILE, load_config, profile_changes
     from kneectl.control.trajectory import gait_cycle_s
 
-    source = args.config or default_config_path()
+    # A machine without a real-time kernel (this one, CI's): the bench profile's tolerances
+    # of its stalls (etc/kneectl-bench.yaml says why), unless a config is given.
+    source = args.config or BENCH_PROFILE
     cfg = load_config(source)
     bus = args.bus or f"udp_multicast:239.203.{(os.getpid() >> 8) & 0xFF}.{os.getpid() & 0xFF}"
     out = args.out
@@ -83,14 +67,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     cycle_s = gait_cycle_s(cfg.trajectory.gait, args.speed_kph)
     with ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
         socket_path = str(Path(tmp) / "control.sock")
-        demo_config = Path(tmp) / "kneectl.yaml"
-        demo_config.write_text(edited_yaml(source, NON_REALTIME_EDITS))
         print(f"starting firmware_sim (subject {args.subject}) and the daemon on {bus}")
-        print(
-            "(a machine without a real-time kernel: the demo tolerates the machine's stalls "
-            "with " + ", ".join(f"{k} = {v}" for k, v in NON_REALTIME_EDITS.items())
-            + "; the exoskeleton's config is etc/kneectl.yaml)"
-        )
+        if source == BENCH_PROFILE:
+            changes = ", ".join(f"{k} = {v}" for k, v in profile_changes(source).items())
+            print(
+                f"(config {source}: a machine without a real-time kernel; its stalls are "
+                f"tolerated with {changes}; the exoskeleton's config is etc/kneectl.yaml)"
+            )
         _spawn(
             stack,
             [
@@ -101,16 +84,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 bus,
                 "--subject",
                 args.subject,
-                "--rt-priority",
-                "50",
                 "--config",
-                str(demo_config),
+                str(source),
             ],
             out / "firmware_sim.log",
         )
         time.sleep(1.0)
         daemon_log = out / "daemon.log"
-        daemon = _spawn(stack, daemon_argv(demo_config, bus, socket_path, out), daemon_log)
+        daemon = _spawn(stack, daemon_argv(source, bus, socket_path, out), daemon_log)
         client = stack.enter_context(
             connect_when_up(socket_path, daemon, START_TIMEOUT_S, log_path=daemon_log)
         )

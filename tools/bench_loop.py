@@ -55,15 +55,8 @@ sys.path.insert(0, str(ROOT))
 from kneectl.bus import native  # noqa: E402
 from kneectl.bus.frames import encode_frame  # noqa: E402
 from kneectl.bus.spec import BusSpec, parse_bus  # noqa: E402
-from kneectl.config import (  # noqa: E402
-    default_config_path,
-    edited_yaml,
-    load_config,
-    parse_config,
-    replace,
-)
+from kneectl.config import BENCH_PROFILE, load_config, replace  # noqa: E402
 from kneectl.daemon.service import Daemon  # noqa: E402
-from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
 from kneectl.logs import configure_logging  # noqa: E402
 
 
@@ -187,8 +180,8 @@ def flood_socket(path: str, stop: threading.Event, count: list[int]) -> None:
 def run_daemon(
     spec: BusSpec, seconds: float, subject: str, busy: bool, workdir: Path
 ) -> dict[str, Any]:
-    # the machine's stalls would end the run in a fault (kneectl.demo.NON_REALTIME_EDITS)
-    cfg = parse_config(edited_yaml(default_config_path(), NON_REALTIME_EDITS))
+    # the machine's stalls would end the run in a fault (etc/kneectl-bench.yaml)
+    cfg = load_config(BENCH_PROFILE)
     cfg = replace(cfg, bus=replace(cfg.bus, interface=spec.interface, channel=spec.channel))
     log_path = workdir / f"daemon-{'busy' if busy else 'quiet'}.log"
     with log_path.open("w") as log_stream:

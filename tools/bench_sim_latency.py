@@ -51,6 +51,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from firmware_sim import cycle  # noqa: E402
+from firmware_sim.cli import DEFAULT_RT_PRIORITY  # noqa: E402
 from firmware_sim.frames import STATE_OPERATIONAL  # noqa: E402
 from firmware_sim.layout import ROUTE_SYNC, SimArrays, cyclic  # noqa: E402
 from firmware_sim.runtime import Simulator  # noqa: E402
@@ -68,7 +69,7 @@ MASTER_HEARTBEAT = 0x77F
 SENSOR_BOOTUP = 0x702
 SDO_REQUEST, SDO_RESPONSE = 0x601, 0x581
 PYTHON_PATH_COMMIT = "7a61914"  # firmware_sim's Python cycle, the last before the compiled one
-SIM_RT_PRIORITY = 50
+SIM_RT_PRIORITY = DEFAULT_RT_PRIORITY  # today's Python path gets the compiled one's
 MASTER_RT_PRIORITY = 80  # the daemon's cycle priority
 RX_BYTES = native.receive_buffer().size
 

@@ -4,7 +4,7 @@
     .venv/bin/python tools/fault_matrix.py [--runs 3]
 
 Runs tests/integration/test_daemon_safety.py ``--runs`` times with $KNEECTL_FAULT_MATRIX
-set, so that each test writes what it measured on the bus (kneectl.demo's test config,
+set, so that each test writes what it measured on the bus (the bench profile's config,
 firmware_sim under SCHED_FIFO): detection (SYNCs from the injection's SDO answer to the
 detecting cycle's quick stop), reaction (SYNCs from that quick stop until the drive reports
 it has left OPERATION ENABLED), torque off (SYNCs until it reports no torque and a

@@ -43,17 +43,16 @@ sys.path.insert(0, str(ROOT / "tools"))
 from bench_loop import run_bare  # noqa: E402
 
 from kneectl.bus.spec import BusSpec  # noqa: E402
-from kneectl.config import default_config_path, edited_yaml  # noqa: E402
+from kneectl.config import BENCH_PROFILE, edited_yaml  # noqa: E402
 from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.layout import State  # noqa: E402
-from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
 
 RSS_LIMIT_MB = 1.0
-# The machine's stalls (kneectl.demo.NON_REALTIME_EDITS): what a soak measures is memory,
-# drops and faults of the software over time, not this VM's scheduling; overruns are
+# The bench profile (the machine's stalls, etc/kneectl-bench.yaml): what a soak measures is
+# memory, drops and faults of the software over time, not this VM's scheduling; overruns are
 # counted and compared with the bare reference loop instead of ending the run.
-SOAK_EDITS = {**NON_REALTIME_EDITS, "limits.overruns_in_row": 1000}
+SOAK_EDITS = {"limits.overruns_in_row": 1000}
 
 
 def rss_kb(pid: int) -> int:
@@ -164,7 +163,7 @@ def main() -> int:
         daemon_log = (tmpdir / "daemon.log").open("wb")
         sock = str(tmpdir / "control.sock")
         config = tmpdir / "kneectl.yaml"  # this machine's stalls are not what a soak tests
-        config.write_text(edited_yaml(default_config_path(), SOAK_EDITS))
+        config.write_text(edited_yaml(BENCH_PROFILE, SOAK_EDITS))
         daemon = subprocess.Popen(
             daemon_argv(config, spec, sock, tmpdir),
             stdout=daemon_log,

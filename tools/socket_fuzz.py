@@ -3,7 +3,7 @@
 
     .venv/bin/python tools/socket_fuzz.py [--requests 10000] [--clients 4] [--quiet-s 20]
 
-firmware_sim and ``kneectl run`` on a fresh bus (the test config of kneectl.demo); the
+firmware_sim and ``kneectl run`` on a fresh bus (the bench profile, etc/kneectl-bench.yaml); the
 daemon enabled and holding. First ``--quiet-s`` seconds with nothing on the socket, then
 ``--requests`` generated requests and raw bytes (kneectl/daemon/fuzz.py: valid and invalid
 JSON, wrong types, unknown commands, random bytes, over-long lines, half lines and hang-ups)
@@ -31,11 +31,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from kneectl.config import default_config_path, edited_yaml  # noqa: E402
+from kneectl.config import BENCH_PROFILE  # noqa: E402
 from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.fuzz import requests  # noqa: E402
-from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
 
 
 def client_worker(
@@ -110,8 +109,7 @@ def main() -> int:
     bus = f"udp_multicast:239.207.{pid >> 8}.{pid & 0xFF}"
     with tempfile.TemporaryDirectory() as tmp:
         tmpdir = Path(tmp)
-        config = tmpdir / "kneectl.yaml"
-        config.write_text(edited_yaml(default_config_path(), NON_REALTIME_EDITS))
+        config = BENCH_PROFILE
         sim = subprocess.Popen(
             [
                 sys.executable,

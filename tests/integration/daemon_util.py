@@ -27,10 +27,9 @@ import pytest
 from canopen.objectdictionary import import_od
 
 from kneectl.bus.spec import BusSpec
-from kneectl.config import edited_yaml
+from kneectl.config import BENCH_PROFILE, edited_yaml, profile_changes
 from kneectl.daemon.cli import daemon_argv
 from kneectl.daemon.client import Client, DaemonUnavailableError
-from kneectl.demo import NON_REALTIME_EDITS
 from tests.busutil import (
     ENV_BOOT_TIMEOUT,
     REPO_ROOT,
@@ -83,17 +82,15 @@ needs_fast_loop = pytest.mark.skipif(
 
 
 def tolerant(timing: dict[str, Any]) -> dict[str, Any]:
-    """``timing`` with NON_REALTIME_EDITS on top; where both set a key, the more tolerant
-    (larger) value: at a slow test period the scaled timeout is the larger one."""
-    merged = {**timing}
-    for key, value in NON_REALTIME_EDITS.items():
-        merged[key] = max(value, merged[key]) if key in merged else value
-    return merged
+    """``timing`` where the bench profile does not tolerate more: where both set a key, the
+    larger value (at a slow test period the scaled timeout is the larger one)."""
+    bench = profile_changes(BENCH_PROFILE)
+    return {key: max(value, bench[key]) if key in bench else value for key, value in timing.items()}
 
 
 def daemon_config(tmp_path: Path, edits: dict[str, Any] | None = None) -> Path:
-    """etc/kneectl.yaml at the test period (timeouts scaled with it), tolerant of this
-    machine's stalls (kneectl.demo.NON_REALTIME_EDITS), with ``edits`` on top; its path."""
+    """The bench profile (etc/kneectl-bench.yaml: etc/kneectl.yaml tolerant of this machine's
+    stalls) at the test period (timeouts scaled with it), with ``edits`` on top; its path."""
     period = sync_period_s()
     scale = period / 0.001
     timing: dict[str, Any] = {
@@ -114,9 +111,7 @@ def daemon_config(tmp_path: Path, edits: dict[str, Any] | None = None) -> Path:
         timing["daemon.realtime_priority"] = 0
     out = tmp_path / "kneectl.yaml"
     out.write_text(
-        edited_yaml(
-            REPO_ROOT / "etc" / "kneectl.yaml", {**tolerant(timing), **(edits or {})}
-        )
+        edited_yaml(BENCH_PROFILE, {**tolerant(timing), **(edits or {})})
     )
     return out
 

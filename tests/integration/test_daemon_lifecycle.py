@@ -121,7 +121,7 @@ def test_a_second_daemon_on_the_same_socket_is_refused(
         assert not start_up, start_up[:5]
         status = daemon.status()
         # the first daemon serves on; its state is its own (READY, unless a stall of this
-        # shared VM longer than the NON_REALTIME_EDITS tolerances faulted it meanwhile)
+        # shared VM longer than the bench profile's tolerances faulted it meanwhile)
         timing = ("drive_pdo_missing", "sensor_pdo_missing", "loop_overruns")
         assert status["state"] == "READY" or status["fault"]["reason"] in timing, status
 

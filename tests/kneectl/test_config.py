@@ -2,15 +2,26 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
 
-from kneectl.config import SOURCE_TREE_CONFIG, Config, ConfigError, load_config, parse_config
+from kneectl.config import (
+    BENCH_PROFILE,
+    SOURCE_TREE_CONFIG,
+    Config,
+    ConfigError,
+    edited_yaml,
+    load_config,
+    parse_config,
+    profile_changes,
+)
 
 SHIPPED = SOURCE_TREE_CONFIG.read_text(encoding="utf-8")
 
@@ -211,9 +222,84 @@ def test_both_loaders_report_a_character_yaml_refuses_in_one_line(loader: str) -
     assert str(info.value).startswith(f"{loader}.yaml: YAML error: ")
 
 
-@pytest.mark.parametrize("key", ["bus.bitrate", "daemon.arrived_tolerance_deg"])
+@pytest.mark.parametrize("key", ["daemon.arrived_tolerance_deg"])
 def test_keys_that_did_nothing_are_gone_from_the_schema(key: str) -> None:
-    """The bit rate is the interface's (systemd/80-can0.network); no code ever read the
-    jog's arrival tolerance. A file that still sets them is refused with the key's path."""
+    """No code ever read the jog's arrival tolerance. A file that still sets it is refused
+    with the key's path."""
     with pytest.raises(ConfigError, match=rf"{re.escape(key)}: unknown key"):
         parse_config(edited(key, 1))
+
+
+# --- profiles: the bench profile and the rules of ``extends`` --------------------------------
+
+
+def _flatten(node: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in node.items():
+        path = f"{prefix}.{key}" if prefix else key
+        out.update(_flatten(value, path) if isinstance(value, dict) else {path: value})
+    return out
+
+
+def test_the_bench_profile_is_the_shipped_config_but_for_its_tolerances() -> None:
+    bench = dataclasses.asdict(load_config(BENCH_PROFILE))
+    shipped = dataclasses.asdict(load_config(SOURCE_TREE_CONFIG))
+    changed = {k for k, v in _flatten(bench).items() if _flatten(shipped)[k] != v}
+    assert changed == set(profile_changes(BENCH_PROFILE))
+    assert changed == {
+        "limits.pdo_missing_cycles",
+        "limits.overruns_in_row",
+        "limits.heartbeat_lost_periods",
+        "daemon.drive_heartbeat_consumer_ms",
+    }
+    for key in changed:  # each one loosens the exoskeleton's value, and says why in its line
+        assert _flatten(bench)[key] > _flatten(shipped)[key], key
+    lines = BENCH_PROFILE.read_text().splitlines()
+    for key in changed:
+        leaf = key.split(".")[-1]
+        line = next(line for line in lines if line.strip().startswith(leaf + ":"))
+        assert "#" in line, line
+
+
+def _profile(tmp_path: Path, text: str, base: str = SHIPPED) -> Path:
+    (tmp_path / "base.yaml").write_text(base)
+    profile = tmp_path / "profile.yaml"
+    profile.write_text(text)
+    return profile
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("extends: base.yaml\nlimits:\n  pdo_missing_cyclez: 25\n",
+         r"profile\.yaml: limits\.pdo_missing_cyclez: not in the base config"),
+        ("extends: base.yaml\nlimits:\n  pdo_missing_cycles: 0\n",
+         r"profile\.yaml: limits\.pdo_missing_cycles: expected a number >= 1"),
+        ("extends: nowhere.yaml\n", r"extends: cannot read the base config .*nowhere\.yaml"),
+        ("extends: profile.yaml\n", r"extends: profile\.yaml extends itself"),
+        ("extends: 3\n", r"extends: expected the base config's file name"),
+        ("extends: base.yaml\nlimits: 3\n", r"limits: expected a mapping"),
+    ],
+)
+def test_a_bad_profile_is_refused_naming_the_key(tmp_path: Path, text: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_config(_profile(tmp_path, text))
+
+
+def test_a_profile_is_read_like_the_file_it_stands_for(tmp_path: Path) -> None:
+    profile = _profile(tmp_path, "extends: base.yaml\nloop:\n  period_s: 0.002\n")
+    standalone = tmp_path / "standalone.yaml"
+    standalone.write_text(edited_yaml(profile, {}))
+    assert load_config(standalone) == load_config(profile)
+    assert load_config(profile).loop.period_s == 0.002
+    assert load_config(profile).limits == load_config(tmp_path / "base.yaml").limits
+
+
+def test_the_bit_rate_is_the_one_the_interface_is_set_to() -> None:
+    """bus.bitrate is what the daemon's receive window is checked against and what
+    firmware_sim's wire model sends at; systemd/80-can0.network sets the interface."""
+    unit = (SOURCE_TREE_CONFIG.parent.parent / "systemd" / "80-can0.network").read_text()
+    rate = re.search(r"^BitRate=(\d+)([kM]?)$", unit, re.M)
+    assert rate is not None
+    bits = int(rate.group(1)) * {"": 1, "k": 1000, "M": 1_000_000}[rate.group(2)]
+    assert load_config(SOURCE_TREE_CONFIG).bus.bitrate == bits
