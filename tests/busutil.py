@@ -52,8 +52,9 @@ ENV_BUS = "KNEECTL_TEST_BUS"
 ENV_PERIOD = "KNEECTL_TEST_PERIOD_S"
 REPO_ROOT = Path(__file__).resolve().parent.parent
 ENV_BOOT_TIMEOUT = "KNEECTL_TEST_BOOT_TIMEOUT_S"  # e.g. 900 in an emulated VM
-BOOT_TIMEOUT_S = 60.0  # a cold numba cache compiles the plant first
+BOOT_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 10.0
+WARM_TIMEOUT_S = 1800.0  # a cold numba cache: a minute or two here, far longer in a VM
 
 _counter = itertools.count(1)
 _AVOID = {"239.74.163.1", "239.74.163.2"}  # etc/kneectl.yaml's bus, python-can's default
@@ -175,6 +176,23 @@ def _command(args: Sequence[str]) -> list[str]:
     return [sys.executable, "-m", "firmware_sim", *args]
 
 
+_warmed: list[bool] = []
+
+
+def warm_numba_cache() -> None:
+    """Once per process: compile the daemon's and firmware_sim's cycles into numba's cache
+    (tools/warm_numba_cache.py), so that no start-up in a test waits for a compiler (a cold
+    cache takes longer than a boot timeout). Quick when the cache is warm. Not where
+    ``$KNEECTL_TEST_BOOT_TIMEOUT_S`` is set: a slow VM's runner warms the cache itself
+    (tools/vcan-vm, docs/vcan.md), and there a second warm-up would take minutes."""
+    if not _warmed and not os.environ.get(ENV_BOOT_TIMEOUT):
+        subprocess.run(
+            [sys.executable, str(REPO_ROOT / "tools" / "warm_numba_cache.py")],
+            check=True, cwd=REPO_ROOT, timeout=WARM_TIMEOUT_S, stdout=subprocess.DEVNULL,
+        )
+        _warmed.append(True)
+
+
 @contextmanager
 def running_firmware_sim(
     spec: BusSpec,
@@ -188,6 +206,7 @@ def running_firmware_sim(
     stopped however the block ends. Its stdout and stderr go to ``log_path``."""
     if boot_timeout_s is None:
         boot_timeout_s = float(os.environ.get(ENV_BOOT_TIMEOUT) or BOOT_TIMEOUT_S)
+    warm_numba_cache()
     watcher = open_test_bus(spec)
     log = log_path.open("wb")
     proc = subprocess.Popen(

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Compile every numba kernel the daemon and firmware_sim run into numba's cache, no bus.
+"""Compile every numba kernel the daemon and firmware_sim run into numba's cache, no bus
+(also run by the bus tests before their first firmware_sim: tests/busutil.py).
 
     NUMBA_CACHE_DIR=.vcan-vm/numba-cache NUMBA_CPU_NAME=generic \\
         .venv/bin/python tools/warm_numba_cache.py
@@ -36,10 +37,16 @@ def main() -> int:
     t1 = time.perf_counter()
     advance(plant_vector(cfg, "A", drive_train=True), np.zeros(2), 0.0, 1e-4, 1)
     plant_s = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    from firmware_sim.runtime import Simulator
+
+    sim = Simulator(cfg, "A")  # its mailbox's requests compile while it is built
+    sim_s = time.perf_counter() - t2 + sim.compile()
+    sim.link.close()
     print(
         f"numba cache {os.environ.get('NUMBA_CACHE_DIR', '(default: __pycache__)')}, "
         f"cpu {os.environ.get('NUMBA_CPU_NAME', '(host)')}: imports {imported_s:.1f} s, "
-        f"control cycle {loop_s:.1f} s, plant {plant_s:.1f} s"
+        f"control cycle {loop_s:.1f} s, plant {plant_s:.1f} s, firmware_sim's cycle {sim_s:.1f} s"
     )
     return 0
 

@@ -202,6 +202,8 @@ EXOSKELETON_OVERRUN_LIMIT = {"limits.overruns_in_row": SHIPPED.limits.overruns_i
 EXOSKELETON_HEARTBEAT_LIMIT = {
     "limits.heartbeat_lost_periods": SHIPPED.limits.heartbeat_lost_periods
 }
+# a stall of this machine is not what these tests are about (as in the soak, tools/soak.py)
+OVERRUNS_DO_NOT_END_THE_RUN = {"limits.overruns_in_row": 1000}
 
 
 @needs_fast_loop
@@ -257,7 +259,7 @@ def test_angle_sensor_and_motor_encoder_disagree(rig: Rig) -> None:
 
 
 @needs_fast_loop
-@pytest.mark.daemon_edits({"limits.overruns_in_row": 1000})
+@pytest.mark.daemon_edits(OVERRUNS_DO_NOT_END_THE_RUN)
 def test_first_disagreeing_reading_holds_the_torque_and_the_next_faults(rig: Rig) -> None:
     """limits.encoder_disagreement_cycles (2): in the first cycle whose two angles disagree
     the daemon sends the torque of the cycle before (one of them is wrong, and which is not
@@ -314,7 +316,7 @@ def test_pdo_missing_for_three_cycles(rig: Rig, node: int, reason: str) -> None:
 
 
 @needs_fast_loop
-@pytest.mark.daemon_edits({"limits.overruns_in_row": 1000})
+@pytest.mark.daemon_edits(OVERRUNS_DO_NOT_END_THE_RUN)
 def test_sensor_pdos_missing_below_the_limit_hold_the_torque(rig: Rig) -> None:
     """One short of the exoskeleton's limit: no fault, and in the cycles without the
     sensor's angle the daemon sends the torque of the cycle before (it neither computes nor
