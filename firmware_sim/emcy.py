@@ -55,7 +55,6 @@ def emcy(
     state = a.nodes[node].nmt
     if cob & COB_INVALID or state not in (STATE_PRE_OPERATIONAL, STATE_OPERATIONAL):
         return
-    a.nodes[node].emcys += 1
     if a.obj[node, O_SILENT]:
         return
     data = (error_code & 0xFFFF) | ((error_register & 0xFF) << 16)

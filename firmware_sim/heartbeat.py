@@ -35,7 +35,6 @@ def produce(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover -
     n = a.nodes[node]
     if now_ns < n.heartbeat_next_ns:
         return
-    n.heartbeats += 1
     if not (a.obj[node, O_SILENT] or a.obj[node, O_HEARTBEAT_SILENT]):
         cob = HEARTBEAT_BASE + n.node_id
         enqueue(a.cycle, a.queue, node, KIND_HEARTBEAT, cob, 1, n.nmt, now_ns)

@@ -188,11 +188,6 @@ NODE_DT = np.dtype(
         ("node_id", np.int64),
         ("nmt", np.int64),  # NMT state as the heartbeat carries it
         ("heartbeat_next_ns", np.int64),
-        ("syncs", np.int64),
-        ("tpdos_sent", np.int64),
-        ("rpdos", np.int64),
-        ("emcys", np.int64),
-        ("heartbeats", np.int64),
     ]
 )
 MACHINE_DT = np.dtype(

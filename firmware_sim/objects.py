@@ -198,10 +198,6 @@ class ObjectStore:
         assert isinstance(value, int | float), key
         return float(value)
 
-    def set(self, key: Key, value: Value) -> None:
-        """Store without rules or hooks (the device updating its own objects)."""
-        self.values[key] = value
-
     def getter(self, key: Key) -> Getter:
         """A zero-argument reader of ``key``, for the compiled TPDOs."""
         live = self._getters.get(key)

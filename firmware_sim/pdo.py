@@ -332,7 +332,6 @@ def _send(
 ) -> None:  # pragma: no cover - jitted
     if a.obj[node, O_SILENT]:
         return
-    a.nodes[node].tpdos_sent += 1
     enqueue(a.cycle, a.queue, node, KIND_PDO, cob, dlc, word, ready_ns)
 
 
@@ -340,7 +339,6 @@ def _send(
 def sync_tpdos(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cover - jitted
     """The synchronous TPDOs of this SYNC (types 0-240), through the fault injection; the
     live objects must be refreshed first."""
-    a.nodes[node].syncs += 1
     if a.nodes[node].nmt != STATE_OPERATIONAL:
         return
     due = 0
@@ -447,7 +445,6 @@ def receive_rpdo(
     """An RPDO frame: synchronous ones wait for the next SYNC, others apply now."""
     if a.nodes[node].nmt != STATE_OPERATIONAL:
         return
-    a.nodes[node].rpdos += 1
     p = a.rpdo[node, k]
     run = a.rpdo_run[node, k]
     if dlc < p.length:

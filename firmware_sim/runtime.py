@@ -289,6 +289,7 @@ class Simulator:
 
     def boot(self) -> None:
         """Power-on of both nodes (their boot-up frames wait for the cycle)."""
+        self._drain_events()  # what the start-up injections did, before 0x1003 is reset
         now_ns = native.monotonic_ns()
         a = self.arrays
         a.leg[0]["time_ns"] = now_ns

@@ -249,7 +249,12 @@ def responder(name: str, spec: BusSpec, args: argparse.Namespace) -> subprocess.
 def percentiles(latency_ns: np.ndarray) -> dict[str, Any]:
     """µs; a missing answer counts as infinitely late."""
     values = np.where(latency_ns < 0, np.inf, latency_ns * 1e-3)
-    out: dict[str, Any] = {"samples": int(values.size), "missing": int(np.sum(latency_ns < 0))}
+    run = longest = 0
+    for missing in latency_ns < 0:
+        run = run + 1 if missing else 0
+        longest = max(longest, run)
+    out: dict[str, Any] = {"samples": int(values.size), "missing": int(np.sum(latency_ns < 0)),
+                           "longest_missing_run": longest}
     for label, q in (("median", 50), ("p90", 90), ("p99", 99), ("p99.9", 99.9)):
         value = float(np.percentile(values, q))
         out[f"{label}_us"] = round(value, 1) if math.isfinite(value) else None
@@ -366,13 +371,14 @@ def markdown(paths: list[Path]) -> str:
                    f"{r['in_process']['median_us']} / {r['in_process']['p99_us']} µs "
                    "(median / p99)\n")
         out.append("| round | responder | median µs | p99 µs | p99.9 µs | max µs | missing "
-                   "| SDO upload median / p99 µs |")
+                   "(longest run) | SDO upload median / p99 µs |")
         out.append("|---|---|---|---|---|---|---|---|")
         for x in r["runs"]:
             sdo = x.get("sdo")
             sdo_text = f"{sdo['median_us']} / {sdo['p99_us']}" if sdo else ""
             out.append(f"| {x['round'] + 1} | {x['name']} | {x['median_us']} | {x['p99_us']} | "
-                       f"{x['p99.9_us']} | {x['max_us']} | {x['missing']} | {sdo_text} |")
+                       f"{x['p99.9_us']} | {x['max_us']} | {x['missing']} "
+                       f"({x['longest_missing_run']}) | {sdo_text} |")
         out.append("")
         out.append(f"wire time of SYNC + 3 TPDOs: {r['verdict']['wire_time_us']} µs\n")
         out.append("| round | compiled p99 / echo | / Python path | compiled + wire, p99 minus "
