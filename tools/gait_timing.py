@@ -3,7 +3,8 @@
 the daemon's receive window, and how long a config's limits hold.
 
     .venv/bin/python tools/gait_timing.py [--minutes 10] [--runs 1] [--shipped-limits]
-                                          [--sim-arg=--no-wire-time]
+                                          [--sim-arg=--no-wire-time] [--hold]
+                                          [--fuzz-rate 5000]
 
 firmware_sim (its defaults: the CAN wire model on, SCHED_FIFO 50) and `kneectl run` (SCHED_FIFO
 80) on a fresh bus, enabled, walking gait after gait at 1 km/h with subject A for
@@ -12,13 +13,15 @@ shipped `daemon.rx_window_s` (0.8 ms); with ``--shipped-limits`` the profile's t
 back to etc/kneectl.yaml's (the exoskeleton's), and the run ends at the first fault: the
 minutes it took and the fault's row are the figure. From the telemetry of each run: the
 cycles whose three TPDOs were all in the window, SYNC → last TPDO as the daemon measures it
-(``rx_us``), the cycles the loop itself missed.
+(``rx_us``), the cycles the loop itself missed. ``--hold``: enabled and holding, no gait;
+``--fuzz-rate R``: tools/can_fuzz.py in benign mode, R frames a second, the whole time.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -48,9 +51,12 @@ def shipped_limits() -> dict[str, Any]:
     return out
 
 
-def one_run(minutes: float, edits: dict[str, Any], sim_args: list[str]) -> dict[str, Any]:
+def one_run(
+    minutes: float, edits: dict[str, Any], sim_args: list[str], hold: bool, fuzz_rate: float
+) -> dict[str, Any]:
     spec = unique_bus_spec()
     fault: dict[str, Any] | None = None
+    fuzzed: dict[str, Any] | None = None
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
         with (
@@ -61,17 +67,30 @@ def one_run(minutes: float, edits: dict[str, Any], sim_args: list[str]) -> dict[
                 raise RuntimeError("enable refused")
             daemon.wait_state("ENABLED")
             start_s = daemon.status()["loop_time_s"]
+            fuzz = None
+            if fuzz_rate:
+                fuzz = subprocess.Popen(
+                    [sys.executable, str(ROOT / "tools" / "can_fuzz.py"), "--bus", str(spec),
+                     "--mode", "benign", "--rate", str(fuzz_rate),
+                     "--seconds", str(minutes * 60.0)],
+                    stdout=subprocess.PIPE, text=True,
+                )
             end = time.monotonic() + minutes * 60.0
             while time.monotonic() < end:
                 status = daemon.status()
                 if status["state"] == "FAULT":
                     fault = {**status["fault"], "after_min": (status["loop_time_s"] - start_s) / 60}
                     break
-                if status["state"] == "ENABLED":
+                if status["state"] == "ENABLED" and not hold:
                     reply = daemon.command("gait", speed_kph=1.0, cycles=GAIT_CYCLES)
                     if not reply["ok"]:
                         raise RuntimeError(f"gait refused: {reply}")
                 time.sleep(0.5)
+            if fuzz is not None:
+                if fault is not None:
+                    fuzz.terminate()
+                output, _ = fuzz.communicate(timeout=120)
+                fuzzed = json.loads(output) if output.strip() else {"total": "stopped early"}
             data = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
     walking = data[data["t_s"] >= start_s]
     complete = walking["missing"] == 0
@@ -84,6 +103,7 @@ def one_run(minutes: float, edits: dict[str, Any], sim_args: list[str]) -> dict[
         "rx_us_median_p99_p999_max": [round(float(v), 1) for v in
                                       (*np.percentile(rx_us, [50, 99, 99.9]), rx_us.max())],
         "fault": fault,
+        "fuzz": fuzzed,
     }
 
 
@@ -95,6 +115,9 @@ def main() -> int:
                    help="the exoskeleton's tolerances (etc/kneectl.yaml), until the first fault")
     p.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
                    help="an extra firmware-sim argument, e.g. --sim-arg=--no-wire-time")
+    p.add_argument("--hold", action="store_true", help="enabled and holding, no gait")
+    p.add_argument("--fuzz-rate", type=float, default=0.0,
+                   help="benign CAN fuzzing (tools/can_fuzz.py) at this many frames a second")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     edits = shipped_limits() if args.shipped_limits else {}
@@ -102,17 +125,20 @@ def main() -> int:
     runs = []
     for k in range(args.runs):
         loadavg = list(Path("/proc/loadavg").read_text().split()[:3])
-        run = {"run": k + 1, "loadavg_start": loadavg, **one_run(args.minutes, edits, args.sim_arg)}
+        result = one_run(args.minutes, edits, args.sim_arg, args.hold, args.fuzz_rate)
+        run = {"run": k + 1, "loadavg_start": loadavg, **result}
         runs.append(run)
         print(json.dumps(run), file=sys.stderr)
-    print(f"## Gait against firmware_sim: {args.minutes:g} min per run, "
+    what = "holding" if args.hold else "gait"
+    noise = f", benign CAN fuzzing at {args.fuzz_rate:g}/s" if args.fuzz_rate else ""
+    print(f"## {what} against firmware_sim{noise}: {args.minutes:g} min per run, "
           f"{'shipped limits' if args.shipped_limits else 'bench profile'}, "
           f"rx window {cfg.daemon.rx_window_s * 1e6:.0f} µs, wire time of the answer "
           f"{cycle_answer_wire_s(cfg.bus.bitrate) * 1e6:.0f} µs, simulator args "
           f"{' '.join(args.sim_arg) or '(defaults)'}\n")
     print("| run | load avg (start) | cycles | all TPDOs in the window | SYNC → last TPDO µs "
-          "median / p99 / p99.9 / max | loop's missed cycles | first fault |")
-    print("|---|---|---|---|---|---|---|")
+          "median / p99 / p99.9 / max | loop's missed cycles | first fault | fuzz frames sent |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in runs:
         fault = r["fault"]
         fault_text = (f"{fault['reason']} after {fault['after_min']:.1f} min ({fault['text']})"
@@ -120,7 +146,8 @@ def main() -> int:
         print(f"| {r['run']} | {' '.join(r['loadavg_start'])} | {r['cycles']} | "
               f"{r['all_tpdos_in_window']:.4%} | "
               f"{' / '.join(f'{v:g}' for v in r['rx_us_median_p99_p999_max'])} | "
-              f"{r['loop_missed_cycles']} | {fault_text} |")
+              f"{r['loop_missed_cycles']} | {fault_text} | "
+              f"{r['fuzz']['total'] if r['fuzz'] else ''} |")
     if args.json:
         args.json.write_text(json.dumps(runs, indent=2) + "\n")
     return 0
