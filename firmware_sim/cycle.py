@@ -87,6 +87,7 @@ from firmware_sim.layout import (
 from firmware_sim.physics import advance_leg
 from firmware_sim.wire import due, enqueue, heard, wake_ns
 from kneectl.bus import frames as fr
+from kneectl.bus.layout import HEARTBEAT_BASE, NMT_COB
 from kneectl.bus.native import c_ppoll, now_ns, recv_bytes, send_bytes
 
 __all__ = [
@@ -116,8 +117,6 @@ MAX_WAIT_NS = 50_000_000  # longest sleep: how soon a stop request is seen at th
 POLL_SOCKET_REVENTS = 6  # struct pollfd: int fd, short events, short revents
 POLL_WAKE_REVENTS = 14
 ROUTE_SYNC_ANY = ROUTE_SYNC | (ROUTE_SYNC << 1)
-HEARTBEAT_BASE = 0x700
-NMT_COB = 0x000
 
 
 # --- small helpers --------------------------------------------------------------------------

@@ -24,10 +24,10 @@ from firmware_sim.layout import (
     cyclic,
 )
 from firmware_sim.wire import enqueue
+from kneectl.bus.layout import HEARTBEAT_BASE
 
 __all__ = ["check", "disarm", "heard", "next_check_ns", "produce", "take_consumers"]
 
-HEARTBEAT_BASE = 0x700
 
 
 @cyclic

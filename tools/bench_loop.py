@@ -55,7 +55,13 @@ sys.path.insert(0, str(ROOT))
 from kneectl.bus import native  # noqa: E402
 from kneectl.bus.frames import encode_frame  # noqa: E402
 from kneectl.bus.spec import BusSpec, parse_bus  # noqa: E402
-from kneectl.config import BENCH_PROFILE, load_config, replace  # noqa: E402
+from kneectl.config import (  # noqa: E402
+    BENCH_PROFILE,
+    edited_yaml,
+    load_config,
+    profile_changes,
+    replace,
+)
 from kneectl.daemon.service import Daemon  # noqa: E402
 from kneectl.logs import configure_logging  # noqa: E402
 
@@ -317,7 +323,8 @@ def startup_of(tree: Path, spec: BusSpec, cache_dir: Path, workdir: Path) -> dic
     from kneectl.daemon.client import connect_when_up
 
     config = workdir / "kneectl.yaml"
-    config.write_text(edited_yaml(tree / "etc" / "kneectl.yaml", NON_REALTIME_EDITS))
+    # the bench profile's tolerances on the tree's own file (its loader may not read profiles)
+    config.write_text(edited_yaml(tree / "etc" / "kneectl.yaml", profile_changes(BENCH_PROFILE)))
     socket_path = workdir / "startup.sock"
     log_path = workdir / "startup.log"
     argv = [tree_python(tree), *daemon_argv(config, spec, socket_path, workdir)[1:]]

@@ -10,6 +10,8 @@ the config refuses a receive window shorter than the cycle's answer takes (kneec
 
 from __future__ import annotations
 
+from kneectl.bus.layout import PDOS, Direction
+
 __all__ = [
     "BITS_PER_BYTE",
     "CYCLE_TPDO_BYTES",
@@ -23,9 +25,8 @@ STANDARD_BITS = 55  # a standard frame without data: worst-case stuffing, interf
 EXTENDED_BITS = 80
 BITS_PER_BYTE = 10  # 8 data bits and the 2 stuff bits they may add
 
-# the cycle's answer to a SYNC (BRIEF §3; the mappings kneectl/bus/bringup.py writes): drive
-# TPDO1 (statusword, position, torque), drive TPDO2 (velocity), sensor TPDO1 (position)
-CYCLE_TPDO_BYTES = (8, 4, 4)
+# the cycle's answer to a SYNC: the TPDOs of the bus layout (kneectl/bus/layout.py, BRIEF §3)
+CYCLE_TPDO_BYTES = tuple(p.dlc for p in PDOS if p.direction is Direction.TPDO)
 
 
 def frame_bits(dlc: int, extended: bool = False) -> int:

@@ -272,12 +272,12 @@ def _profile(tmp_path: Path, text: str, base: str = SHIPPED) -> Path:
     ("text", "message"),
     [
         ("extends: base.yaml\nlimits:\n  pdo_missing_cyclez: 25\n",
-         r"profile\.yaml: limits\.pdo_missing_cyclez: not in the base config"),
+         r"profile\.yaml: limits\.pdo_missing_cyclez: not in the base file"),
         ("extends: base.yaml\nlimits:\n  pdo_missing_cycles: 0\n",
          r"profile\.yaml: limits\.pdo_missing_cycles: expected a number >= 1"),
-        ("extends: nowhere.yaml\n", r"extends: cannot read the base config .*nowhere\.yaml"),
+        ("extends: nowhere.yaml\n", r"nowhere\.yaml: base file not found"),
         ("extends: profile.yaml\n", r"extends: profile\.yaml extends itself"),
-        ("extends: 3\n", r"extends: expected the base config's file name"),
+        ("extends: 3\n", r"extends: expected the base file's name"),
         ("extends: base.yaml\nlimits: 3\n", r"limits: expected a mapping"),
     ],
 )

@@ -212,12 +212,15 @@ def simulator(cfg: Config) -> Any:
     from firmware_sim.runtime import Simulator
 
     sim = Simulator(cfg, "A")
+    a = sim.arrays
+    sim.link.close()
     return (
-        sim.idle_tick_s,
-        sim.sync_lost_periods,
-        sim.leg.step_s,
-        tuple(sim.leg.state),
-        sim.sensor.noise_rad,
+        int(a.cycle[0]["idle_tick_ns"]),
+        int(a.cycle[0]["sync_lost_periods"]),
+        int(a.cycle[0]["bitrate"]),  # the wire model's
+        int(a.leg[0]["step_ns"]),
+        tuple(a.leg_state),
+        float(a.sensor[0]["noise_rad"]),
         sorted(drive_boot_values(cfg).items()),
     )
 
@@ -264,6 +267,7 @@ PROBES: dict[str, Probe | str] = {
     "bus.sensor_node_id": params,
     "bus.master_node_id": params,
     "bus.heartbeat_period_ms": params,
+    "bus.bitrate": simulator,
     "drive.motor_rated_torque_nm": bringup,
     "drive.max_torque_permille": bringup,
     "drive.motor_rotor_inertia_kgm2": plant,
