@@ -17,7 +17,6 @@ plain ``can.Bus`` hears every group of the port, i.e. every other test running a
 
 from __future__ import annotations
 
-import itertools
 import os
 import signal
 import subprocess
@@ -56,7 +55,7 @@ BOOT_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 10.0
 WARM_TIMEOUT_S = 1800.0  # a cold numba cache: a minute or two here, far longer in a VM
 
-_counter = itertools.count(1)
+_used: set[str] = set()
 _AVOID = {"239.74.163.1", "239.74.163.2"}  # etc/kneectl.yaml's bus, python-can's default
 
 
@@ -74,11 +73,15 @@ def unique_bus_spec() -> BusSpec:
     if text:
         return parse_bus_spec(text)
     while True:
-        # 16 bits of the pid and a per-process counter: groups of tests that run at the
-        # same time (in this process or another) differ
-        n = ((os.getpid() & 0xFFFF) << 8) | (next(_counter) & 0xFF)
+        # 24 random bits, none used twice in this process: groups of tests that run at the
+        # same time (in this process or another) differ. Not the pid: with pid_max 32768
+        # here pids come round again within a busy hour, and a simulator a killed run left
+        # behind keeps sending to its group (seen: another run's SYNC and TPDOs in a fresh
+        # listener); nor a counter of 8 bits, which a full suite wraps.
+        n = int.from_bytes(os.urandom(3), "big")
         group = f"239.{(n >> 16) & 0xFF}.{(n >> 8) & 0xFF}.{n & 0xFF}"
-        if group not in _AVOID:
+        if group not in _AVOID and group not in _used:
+            _used.add(group)
             return BusSpec("udp_multicast", group)
 
 
