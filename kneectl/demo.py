@@ -19,6 +19,7 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
+from kneectl.config import Config
 from kneectl.daemon.cli import daemon_argv
 from kneectl.daemon.client import Client, connect_when_up
 
@@ -53,27 +54,64 @@ def _wait(client: Client, done: Any, timeout_s: float) -> dict[str, Any]:
         time.sleep(0.05)
 
 
+def wearer_edits(cfg: Config, subject: str) -> dict[str, Any]:
+    """The config's ``wearer`` set to the leg firmware_sim simulates, so that the daemon
+    checks each gait against the leg it will move (kneectl/control/feasibility.py)."""
+    if subject == "none":
+        return {"wearer.worn": False}
+    leg = cfg.plant.subjects[subject]
+    return {"wearer.worn": True, "wearer.height_m": leg.height_m, "wearer.mass_kg": leg.mass_kg}
+
+
+def _torque_figures(telemetry: Path, period_s: float, cycle_s: float) -> str:
+    """The torque's high-frequency RMS (kneectl/control/metrics.py) over the gait after its
+    first cycle, the whole torque-on record filtered."""
+    import numpy as np
+
+    from kneectl.control.metrics import HF_CUTOFF_HZ, torque_hf_rms_nm
+    from kneectl.daemon.layout import State
+
+    data = np.atleast_1d(np.genfromtxt(telemetry, delimiter=",", names=True))
+    on = data[data["state"] >= State.ENABLED]
+    running_t = on["t_s"][on["state"] == State.RUNNING]
+    if len(on) < 2 or len(running_t) == 0:
+        return "torque: no gait recorded"
+    keep = (on["state"] == State.RUNNING) & (on["t_s"] >= running_t[0] + cycle_s)
+    if not keep.any():
+        return "torque: the gait ended within its first cycle"
+    hf = torque_hf_rms_nm(on["u_nm"], period_s, keep=keep)
+    peak = float(np.max(np.abs(on["u_nm"][keep])))
+    return (
+        f"torque after the first cycle: peak {peak:.1f} N·m, above {HF_CUTOFF_HZ:g} Hz "
+        f"{hf:.3f} N·m RMS"
+    )
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from kneectl.config import BENCH_PROFILE, load_config, profile_changes
+    from kneectl.config import BENCH_PROFILE, edited_yaml, load_config, profile_changes
     from kneectl.control.trajectory import gait_cycle_s
 
     # A machine without a real-time kernel (this one, CI's): the bench profile's tolerances
     # of its stalls (etc/kneectl-bench.yaml says why), unless a config is given.
-    source = args.config or BENCH_PROFILE
-    cfg = load_config(source)
+    profile = args.config or BENCH_PROFILE
+    edits = wearer_edits(load_config(profile), args.subject)
     bus = args.bus or f"udp_multicast:239.203.{(os.getpid() >> 8) & 0xFF}.{os.getpid() & 0xFF}"
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
-    cycle_s = gait_cycle_s(cfg.trajectory.gait, args.speed_kph)
     with ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
         socket_path = str(Path(tmp) / "control.sock")
+        source = Path(tmp) / "kneectl.yaml"
+        source.write_text(edited_yaml(profile, edits))
+        cfg = load_config(source)
+        cycle_s = gait_cycle_s(cfg.trajectory.gait, args.speed_kph)
         print(f"starting firmware_sim (subject {args.subject}) and the daemon on {bus}")
-        if source == BENCH_PROFILE:
-            changes = ", ".join(f"{k} = {v}" for k, v in profile_changes(source).items())
+        if profile == BENCH_PROFILE:
+            changes = ", ".join(f"{k} = {v}" for k, v in profile_changes(profile).items())
             print(
-                f"(config {source}: a machine without a real-time kernel; its stalls are "
+                f"(config {profile}: a machine without a real-time kernel; its stalls are "
                 f"tolerated with {changes}; the exoskeleton's config is etc/kneectl.yaml)"
             )
+        print("(wearer: " + ", ".join(f"{k} = {v}" for k, v in edits.items()) + ")")
         _spawn(
             stack,
             [
@@ -112,6 +150,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         reply = client.request({"cmd": "gait", "speed_kph": args.speed_kph, "cycles": args.cycles})
         if not reply["ok"]:
             print(f"gait refused: {reply['message']}", file=sys.stderr)
+            client.request({"cmd": "disable"})
             return 1
         status = _wait(client, lambda s: s["state"] == "RUNNING", 5.0)
         status = _wait(client, lambda s: s["state"] != "RUNNING", args.cycles * cycle_s + 15.0)
@@ -132,6 +171,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     after_first = [e["max_abs_error_deg"] for e in errors[1:]]
     if after_first:
         print(f"  after the first cycle: max |e| = {max(after_first):.3f}°")
+    print("  " + _torque_figures(telemetry, cfg.loop.period_s, cycle_s))
     if status["fault"]:
         print(f"FAULT: {status['fault']['text']}")
     print(f"daemon exit status {code}; telemetry {telemetry}")

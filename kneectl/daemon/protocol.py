@@ -154,8 +154,12 @@ def _check_ranges(cmd: str, args: dict[str, float | int], cfg: Config) -> None:
         args["speed_dps"] = speed
 
 
-def reply_error(kind: str, message: str, req_id: Any = None) -> bytes:
-    body: dict[str, Any] = {"ok": False, "error": kind, "message": message}
+def reply_error(
+    kind: str, message: str, req_id: Any = None, details: dict[str, Any] | None = None
+) -> bytes:
+    """An error reply; ``details`` are extra fields a client may act on (e.g. the highest
+    admissible speed of a refused gait)."""
+    body: dict[str, Any] = {"ok": False, "error": kind, "message": message, **(details or {})}
     if req_id is not None:
         body["id"] = req_id
     return (json.dumps(body) + "\n").encode()

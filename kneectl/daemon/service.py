@@ -30,6 +30,7 @@ from kneectl.bus.layout import cycle_receive_cob_ids
 from kneectl.bus.nmt import state_name as nmt_state_name
 from kneectl.bus.spec import BusSpec, open_bus
 from kneectl.config import Config
+from kneectl.control.feasibility import admit_gait
 from kneectl.control.trajectory import gait_cycle_s
 from kneectl.daemon.engine import ControlLoop
 from kneectl.daemon.layout import (
@@ -320,6 +321,22 @@ class Daemon:
         args = request.args
         a0 = a1 = 0.0
         if request.cmd == "gait":
+            # nothing moves for a gait the axis cannot follow (BRIEF §2): its predicted peak
+            # torque and knee speed within limit_fraction of the limits
+            admission = admit_gait(self.cfg, float(args["speed_kph"]))
+            if not admission.admissible:
+                self.log.warning("gait refused", reason=admission.reason)
+                return reply_error(
+                    "infeasible",
+                    admission.reason,
+                    request.id,
+                    {
+                        "limited_by": admission.limited_by,
+                        "highest_admissible_speed_kph": round(
+                            admission.highest_admissible_speed_kph, 2
+                        ),
+                    },
+                )
             a0 = gait_cycle_s(self.cfg.trajectory.gait, float(args["speed_kph"]))
             a1 = float(args["cycles"])
         elif request.cmd == "jog":

@@ -47,6 +47,11 @@ def test_demo_walks_its_gait_and_leaves_logs_telemetry_and_figures(
     assert [c for c, _ in cycles] == ["1", "2"], text
     assert re.search(r"after the first cycle: max \|e\| = \d+\.\d+°", text), text
     assert "daemon exit status 0" in text, text
+    # the daemon checks the gait against the leg firmware_sim simulates (subject A)
+    assert "wearer.height_m = 1.75, wearer.mass_kg = 75.0" in text, text
+    # issue 14's goal for the torque over the bus: above 8 Hz at most 1 N·m RMS
+    hf = re.search(r"above 8 Hz (\d+\.\d+) N·m RMS", text)
+    assert hf is not None and float(hf.group(1)) <= 1.0, text
     assert (out / "daemon.log").stat().st_size > 0
     assert (out / "firmware_sim.log").exists()
     telemetry = re.search(r"telemetry (\S+\.csv)", text)
