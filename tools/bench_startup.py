@@ -15,8 +15,8 @@ the time to exit 0.
 ``--python`` runs another checkout's daemon (its venv's python, with that checkout as the
 working directory); ``--baseline`` a second one whose runs alternate with the first's, for a
 comparison in one run on a machine whose load comes and goes. The config is
-etc/kneectl.yaml with kneectl.demo.NON_REALTIME_EDITS (this machine's stalls), on a fresh
-udp_multicast group unless ``--bus`` says otherwise. Markdown on stdout.
+etc/kneectl.yaml with the bench profile's tolerances (etc/kneectl-bench.yaml: this machine's
+stalls), on a fresh udp_multicast group unless ``--bus`` says otherwise. Markdown on stdout.
 """
 
 from __future__ import annotations
@@ -43,8 +43,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from kneectl.config import default_config_path, edited_yaml  # noqa: E402
-from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
+from kneectl.config import BENCH_PROFILE, default_config_path, edited_yaml, profile_changes  # noqa: E402
 
 READY_TIMEOUT_S = 120.0
 
@@ -286,7 +285,7 @@ def main() -> int:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         config = work / "kneectl.yaml"
-        config.write_text(edited_yaml(default_config_path(), NON_REALTIME_EDITS))
+        config.write_text(edited_yaml(default_config_path(), profile_changes(BENCH_PROFILE)))
         sim_python = pythons[-1]
         with firmware_sim(sim_python, checkout_of(sim_python), config, bus, work / "sim.log"):
             for i in range(args.runs):

@@ -3,9 +3,9 @@
 
     .venv/bin/python tools/cycle_faults.py [--seconds 20]
 
-The daemon (kneectl.daemon.service.Daemon, in this process, kneectl.demo's
-NON_REALTIME_EDITS) against a firmware_sim process on a fresh udp_multicast group: READY,
-enable, a gait at 1 km/h; the cycle thread's minor and major faults
+The daemon (kneectl.daemon.service.Daemon, in this process, etc/kneectl.yaml with the bench
+profile's tolerances, etc/kneectl-bench.yaml) against a firmware_sim process on a fresh
+udp_multicast group: READY, enable, a gait at 1 km/h; the cycle thread's minor and major faults
 (/proc/self/task/TID/stat) from its start to 1 s into the gait, then over ``--seconds`` of
 gait. What the memory locking must give (docs/deployment.md, "Footprint"): none while it
 runs. One line on stdout.
@@ -29,9 +29,15 @@ sys.path.insert(0, str(ROOT / "tools"))
 from bench_loop import firmware_sim  # noqa: E402
 
 from kneectl.bus.spec import BusSpec  # noqa: E402
-from kneectl.config import default_config_path, edited_yaml, parse_config, replace  # noqa: E402
+from kneectl.config import (  # noqa: E402
+    BENCH_PROFILE,
+    default_config_path,
+    edited_yaml,
+    parse_config,
+    profile_changes,
+    replace,
+)
 from kneectl.daemon.service import Daemon  # noqa: E402
-from kneectl.demo import NON_REALTIME_EDITS  # noqa: E402
 from kneectl.logs import configure_logging  # noqa: E402
 
 
@@ -47,7 +53,7 @@ def main() -> int:
     args = parser.parse_args()
     pid = os.getpid() & 0xFFFF
     spec = BusSpec("udp_multicast", f"239.206.{pid >> 8}.{pid & 0xFF}")
-    cfg = parse_config(edited_yaml(default_config_path(), NON_REALTIME_EDITS))
+    cfg = parse_config(edited_yaml(default_config_path(), profile_changes(BENCH_PROFILE)))
     cfg = replace(cfg, bus=replace(cfg.bus, interface=spec.interface, channel=spec.channel))
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

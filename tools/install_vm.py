@@ -15,8 +15,8 @@ tools/uml/xstate_preload.c (built here; ``--preload SO`` takes another).
 In the guest (tools/install_vm_guest.sh, started by a unit once the system is up): the
 release of tools/release is installed offline with its tools/install; a vcan named can0
 (the unit's own device and 80-can0.network, unchanged) with firmware-sim from the installed
-venv; the config edited to the bench profile of tools/test-vcan (50 ms, kneectl.demo's
-NON_REALTIME_EDITS) and installed again (the edit must stay); ``systemctl start kneectl``
+venv; the config edited to the bench profile of tools/test-vcan (50 ms, the bench
+profile's tolerances) and installed again (the edit must stay); ``systemctl start kneectl``
 to READY (warm, then with an empty numba cache: the first boot); ``kneectl status`` as a
 member of the group and as another user; ``systemctl stop``; a fault with priority 3 in the
 journal; ``systemd-analyze security``; ``tools/install --uninstall``. Prints each check and
@@ -204,7 +204,8 @@ def preload_library(given: Path | None) -> Path:
 
 def bench_config(out: Path) -> None:
     """etc/kneectl.yaml at the bench profile of tools/test-vcan (its period, timeouts scaled,
-    NON_REALTIME_EDITS), on the exoskeleton's bus name: tests/integration/daemon_util.py."""
+    the tolerances of etc/kneectl-bench.yaml), on the exoskeleton's bus name:
+    tests/integration/daemon_util.py."""
     os.environ["KNEECTL_TEST_PERIOD_S"] = str(BENCH_PERIOD_S)
     sys.path.insert(0, str(ROOT))
     from tests.integration.daemon_util import daemon_config
