@@ -231,6 +231,16 @@ def host_digest(python: Path) -> str:
 # --- the guest side ---------------------------------------------------------------------
 
 
+def _guest_tmp(rundir: Path) -> list[str]:
+    """The guest's own /tmp and /run, in its memory (AF_UNIX sockets do not work on hostfs).
+    A checkout under /tmp (a CI's clone) would be hidden by a tmpfs on /tmp: then the
+    guest's temporary files go to /run/tmp (``TMPDIR``) and /tmp stays the host's."""
+    lines = ["run mount -t tmpfs tmpfs /run"]
+    if any(p.is_relative_to("/tmp") for p in (ROOT, rundir.resolve())):
+        return [*lines, "mkdir -p /run/tmp", "export TMPDIR=/run/tmp"]
+    return ["run mount -t tmpfs tmpfs /tmp", *lines]
+
+
 def init_script(
     rundir: Path,
     s: Setup,
@@ -260,8 +270,7 @@ def init_script(
         "mkdir -p /dev/pts /dev/shm",
         "run mount -t devpts devpts /dev/pts",
         "run mount -t tmpfs tmpfs /dev/shm",
-        "run mount -t tmpfs tmpfs /tmp",
-        "run mount -t tmpfs tmpfs /run",
+        *_guest_tmp(rundir),
         'echo ok > "$R/mounted"',
         f'{q(str(s.regprobe))} > "$R/regprobe" 2>&1 || fail "$(cat "$R/regprobe")"',
         f"d=$(OPENBLAS_NUM_THREADS=1 timeout {check_timeout_s:g} {q(str(s.python))} "

@@ -6,15 +6,16 @@ model."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import canopen
 import numpy as np
 import pytest
 
 from firmware_sim.bus import BusSpec
-from kneectl.config import load_config
+from kneectl.config import default_config_path, edited_yaml, load_config
 from kneectl.plant import advance, plant_vector
-from tests.busutil import SimProcess
+from tests.busutil import SimProcess, StartSim
 from tests.firmware_sim.master import DRIVE_TPDO1, SENSOR_TPDO1, Master, co, rpdo1
 
 TPDO3 = 0x381
@@ -74,10 +75,23 @@ def _remap(m: Master) -> None:
     drive.tpdo.save()
 
 
+# The drive's SYNC-loss watch (no SYNC for simulator.sync_lost_periods expected periods:
+# torque 0; tests/firmware_sim/test_leg_bus.py trips it) is widened for the motion check
+# only: this test's master is a Python loop at normal priority, whose SYNCs came up to 12
+# periods late at load 6 here, and the drive then rightly took the torque off for part of
+# the cycles (seen as a fitted θ̈ 30-45 % low, the reported torque alternating 0 / 795 ‰).
+SYNC_LOST_PERIODS = 1000
+
+
 def test_remap_walk_402_and_cst_motion_matches_model(
-    firmware_sim: SimProcess, bus_spec: BusSpec, sync_period: float
+    start_firmware_sim: StartSim, bus_spec: BusSpec, sync_period: float, tmp_path: Path
 ) -> None:
-    cfg = load_config()
+    config = tmp_path / "kneectl.yaml"
+    config.write_text(
+        edited_yaml(default_config_path(), {"simulator.sync_lost_periods": SYNC_LOST_PERIODS})
+    )
+    start_firmware_sim("--config", str(config))
+    cfg = load_config(config)
     with Master(bus_spec, sync_period) as m:
         drive = m.drive
         drive.nmt.state = "PRE-OPERATIONAL"
@@ -128,13 +142,21 @@ def test_remap_walk_402_and_cst_motion_matches_model(
         complete = [c for c in cycles if all(cob in c.frames for cob in expect[:3])]
         assert len(complete) >= 990
         assert all(c.u16(DRIVE_TPDO1) & 0x6F == 0x27 for c in complete)
+        assert cfg.simulator.sync_lost_periods == SYNC_LOST_PERIODS
 
         # motion against the model
         torques = np.array([c.i16(DRIVE_TPDO1, 6) for c in complete])
-        assert set(torques[torques != 0]) == {permille}
         first = int(np.argmax(torques != 0))
-        onset_s = complete[first - 1].sync_time_s  # TPDO k reports the torque since SYNC k-1
-        t = np.array([c.sync_time_s for c in complete]) - onset_s
+        assert first > 0 and set(torques[first:]) == {permille}  # on from onset, constant
+        # each sample's time is its TPDO1's arrival here, not the SYNC's sending: the
+        # simulator integrates the leg to the time it handles a SYNC and answers at once, so
+        # the arrival is within the answer's latency of the leg's time; when the machine
+        # stalls the simulator, the SYNCs it missed are handled in a burst at one leg time,
+        # which the SYNCs' send times would spread over the stall (seen in CI at load 5: a
+        # fitted θ̈ 45 % low). TPDO k reports the torque since SYNC k-1.
+        arrival_s = np.array([c.frames[DRIVE_TPDO1].time_s for c in complete])
+        onset_s = arrival_s[first - 1]
+        t = arrival_s - onset_s
         counts = np.array([c.i32(DRIVE_TPDO1, 2) for c in complete])
         per_rad = cfg.drive.encoder_counts_per_turn * cfg.drive.gear_ratio / (2 * math.pi)
         angle = counts / per_rad

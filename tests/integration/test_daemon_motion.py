@@ -59,7 +59,12 @@ def test_five_gait_cycles_track_within_a_degree(firmware_sim: SimProcess, tmp_pa
     assert daemon.exit_code == 0
     data = np.genfromtxt(telemetry, delimiter=",", names=True)
     assert np.all(np.diff(data["cycle"]) >= 1)  # every cycle's sample, in order
-    assert len(data) >= 5 * 2.8 / sync_period_s()
+    # the record spans the gait, counted in periods: a period the machine stalled the loop
+    # past is skipped and counted (loop.py: the cycle number jumps, no sample; CI at load 5:
+    # 13 987 samples for 14 000 periods, here at load 4-5 up to 1.1 % skipped); that no
+    # sample of a cycle that ran is lost is telemetry_drops == 0 above
+    periods = data["cycle"][-1] - data["cycle"][0] + 1
+    assert periods >= 5 * 2.8 / sync_period_s()
     ends = [c["loop_time_s"] for c in cycles]
     cycle_s = ends[1] - ends[0]
     stalls = [machine_stall(data, end - cycle_s, end) for end in ends]

@@ -154,3 +154,14 @@ def test_without_the_library_stock_uml_dies_at_boot_and_says_why() -> None:
         "vcan-uml: error: boot failed: UML exited with -6 before init ran: "
         "userspace - ptrace set fp regs failed, errno = 14"
     )
+
+
+def test_a_checkout_under_tmp_is_not_hidden_by_the_guest_tmpfs() -> None:
+    """A CI's clone under /tmp: the guest keeps the host's /tmp (the tree, the run
+    directory) and puts its own temporary files in /run/tmp; elsewhere /tmp is the guest's."""
+    v = _tool_module()
+    under_tmp = v._guest_tmp(Path("/tmp/ci/k/.vcan-uml/run/1-2"))
+    assert "run mount -t tmpfs tmpfs /tmp" not in under_tmp
+    assert "export TMPDIR=/run/tmp" in under_tmp
+    if not v.ROOT.is_relative_to("/tmp"):
+        assert "run mount -t tmpfs tmpfs /tmp" in v._guest_tmp(v.STATE / "run" / "1-2")
