@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     loop_s = warm_daemon(args.config)
     print(
-        f"numba cache {os.environ.get('NUMBA_CACHE_DIR', '(default: __pycache__)')}, "
+        f"numba cache {os.environ['NUMBA_CACHE_DIR']}, "
         f"cpu {os.environ.get('NUMBA_CPU_NAME', '(this one)')}: control cycle {loop_s:.1f} s "
         f"({time.perf_counter() - t0:.1f} s with the imports)"
     )

@@ -44,7 +44,7 @@ def main() -> int:
     sim_s = time.perf_counter() - t2 + sim.compile()
     sim.link.close()
     print(
-        f"numba cache {os.environ.get('NUMBA_CACHE_DIR', '(default: __pycache__)')}, "
+        f"numba cache {os.environ['NUMBA_CACHE_DIR']}, "
         f"cpu {os.environ.get('NUMBA_CPU_NAME', '(host)')}: imports {imported_s:.1f} s, "
         f"control cycle {loop_s:.1f} s, plant {plant_s:.1f} s, firmware_sim's cycle {sim_s:.1f} s"
     )
