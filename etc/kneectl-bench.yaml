@@ -4,7 +4,7 @@
 #
 #   firmware-sim --config etc/kneectl-bench.yaml --bus udp_multicast:239.1.2.3 --monitor
 #   kneectl run --config etc/kneectl-bench.yaml --bus udp_multicast:239.1.2.3 \
-#       --socket /tmp/kneectl.sock --telemetry-dir out/telemetry
+#       --socket /tmp/kneectl.sock --telemetry-dir out/telemetry --state-dir out/state
 #
 # Only the keys below differ from etc/kneectl.yaml, which keeps the exoskeleton's values;
 # every other value is read from it (`extends`), so the two cannot drift apart, and a key
@@ -20,4 +20,5 @@ limits:
   heartbeat_lost_periods: 10    # 100 ms without a heartbeat instead of 30 ms
 
 daemon:
+  require_realtime: false       # without a real-time kernel's rights: warn and run on
   drive_heartbeat_consumer_ms: 200  # the drive rides through what the daemon does (≤ 200 ms, BRIEF §4)

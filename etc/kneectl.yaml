@@ -129,8 +129,10 @@ daemon:                         # kneectl run (docs/daemon.md)
   socket_mode: "0660"
   socket_group: ""              # "" keeps the daemon's group (systemd: the unit's Group=)
   telemetry_dir: /var/lib/kneectl/telemetry
+  state_dir: /var/lib/kneectl   # the fault latch and the torque marker (the unit's StateDirectory)
   telemetry_ring_s: 10.0        # samples the writer may fall behind before one is dropped
   realtime_priority: 80         # SCHED_FIFO for the cycle thread where permitted
+  require_realtime: true        # no SCHED_FIFO or no mlockall: refuse to start (BRIEF §4)
   cpu: -1                       # pin the cycle thread to this CPU; -1: leave it to the kernel
   rx_window_s: 0.0008           # after SYNC, wait this long for the cycle's TPDOs
   state_timeout_s: 0.5          # the drive must follow a CiA 402 command within this

@@ -379,8 +379,10 @@ class DaemonConfig:
     socket_mode: str = required(_octal_mode)  # octal, e.g. "0660"
     socket_group: str = required()  # "" keeps the daemon's own group
     telemetry_dir: str = required()
+    state_dir: str = required()  # the latched fault and the torque marker (kept across restarts)
     telemetry_ring_s: float = required(between(1.0, 600.0))
     realtime_priority: int = required(between(0, 99))  # SCHED_FIFO priority; 0: do not ask
+    require_realtime: bool = required()  # refuse to start without SCHED_FIFO and mlockall
     cpu: int = required(between(-1, 1023))  # the cycle thread's CPU; -1: any
     rx_window_s: float = required(gt(0))
     state_timeout_s: float = required(gt(0))
@@ -398,6 +400,13 @@ class DaemonConfig:
     def _check(self, path: str) -> None:
         if not self.socket_path:
             raise ConfigError(f"{path}.socket_path", "expected a path")
+        if not self.state_dir:
+            raise ConfigError(f"{path}.state_dir", "expected a path")
+        if self.require_realtime and self.realtime_priority == 0:
+            raise ConfigError(
+                f"{path}.require_realtime",
+                "needs daemon.realtime_priority above 0 (0 does not ask for SCHED_FIFO)",
+            )
 
 
 @dataclasses.dataclass(frozen=True, slots=True)

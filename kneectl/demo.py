@@ -129,7 +129,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         )
         time.sleep(1.0)
         daemon_log = out / "daemon.log"
-        daemon = _spawn(stack, daemon_argv(source, bus, socket_path, out), daemon_log)
+        argv = daemon_argv(source, bus, socket_path, out, Path(tmp) / "state")
+        daemon = _spawn(stack, argv, daemon_log)
         client = stack.enter_context(
             connect_when_up(socket_path, daemon, START_TIMEOUT_S, log_path=daemon_log)
         )

@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from numba import njit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -192,7 +193,9 @@ def run_daemon(
     log_path = workdir / f"daemon-{'busy' if busy else 'quiet'}.log"
     with log_path.open("w") as log_stream:
         configure_logging(json_lines=True, stream=log_stream)
-        daemon = Daemon(cfg, spec, str(workdir / "control.sock"), workdir / "telemetry")
+        daemon = Daemon(
+            cfg, spec, str(workdir / "control.sock"), workdir / "telemetry", workdir / "state"
+        )
         with firmware_sim(spec, subject, workdir / "firmware_sim.log"):
             daemon.start()
             assert daemon.loop is not None
@@ -316,6 +319,15 @@ def run_daemon_of(tree: Path, spec: BusSpec, seconds: float, subject: str) -> di
     return {"error": f"no result (exit {proc.returncode}): {proc.stderr[-500:]}"}
 
 
+def _has_key(config: Path, dotted: str) -> bool:
+    node: Any = yaml.safe_load(config.read_text())
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return True
+
+
 def startup_of(tree: Path, spec: BusSpec, cache_dir: Path, workdir: Path) -> dict[str, float]:
     """``kneectl run`` of ``tree`` with NUMBA_CACHE_DIR=cache_dir, against a firmware_sim
     already up: seconds from spawn to READY, and the compile time the daemon logs."""
@@ -324,7 +336,10 @@ def startup_of(tree: Path, spec: BusSpec, cache_dir: Path, workdir: Path) -> dic
 
     config = workdir / "kneectl.yaml"
     # the bench profile's tolerances on the tree's own file (its loader may not read profiles)
-    config.write_text(edited_yaml(tree / "etc" / "kneectl.yaml", profile_changes(BENCH_PROFILE)))
+    # (only the keys it has: an older tree knows no daemon.require_realtime, no state_dir)
+    base = tree / "etc" / "kneectl.yaml"
+    edits = {**profile_changes(BENCH_PROFILE), "daemon.state_dir": str(workdir / "state")}
+    config.write_text(edited_yaml(base, {k: v for k, v in edits.items() if _has_key(base, k)}))
     socket_path = workdir / "startup.sock"
     log_path = workdir / "startup.log"
     argv = [tree_python(tree), *daemon_argv(config, spec, socket_path, workdir)[1:]]

@@ -165,7 +165,7 @@ def main() -> int:
         config = tmpdir / "kneectl.yaml"  # this machine's stalls are not what a soak tests
         config.write_text(edited_yaml(BENCH_PROFILE, SOAK_EDITS))
         daemon = subprocess.Popen(
-            daemon_argv(config, spec, sock, tmpdir),
+            daemon_argv(config, spec, sock, tmpdir, tmpdir / "state"),
             stdout=daemon_log,
             stderr=subprocess.STDOUT,
             cwd=ROOT,

@@ -129,7 +129,7 @@ def main() -> int:
         time.sleep(2.0)
         path = str(tmpdir / "control.sock")
         daemon = subprocess.Popen(
-            daemon_argv(config, bus, path, tmpdir),
+            daemon_argv(config, bus, path, tmpdir, tmpdir / "state"),
             stdout=(tmpdir / "daemon.log").open("wb"),
             stderr=subprocess.STDOUT,
             cwd=ROOT,

@@ -24,9 +24,11 @@ def daemon_argv(
     bus: object,
     socket_path: str | os.PathLike[str],
     telemetry_dir: str | os.PathLike[str],
+    state_dir: str | os.PathLike[str] | None = None,
 ) -> list[str]:
     """The command line of ``kneectl run`` as the tools, the demo and the tests start it: this
-    interpreter, a config file, the bus (``INTERFACE:CHANNEL`` or a BusSpec), JSON log lines."""
+    interpreter, a config file, the bus (``INTERFACE:CHANNEL`` or a BusSpec), JSON log lines;
+    ``state_dir`` where the run's fault latch goes (default: the config's daemon.state_dir)."""
     return [
         sys.executable,
         "-m",
@@ -42,6 +44,7 @@ def daemon_argv(
         str(telemetry_dir),
         "--log-format",
         "json",
+        *(["--state-dir", str(state_dir)] if state_dir is not None else []),
     ]
 
 
@@ -102,14 +105,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)  # a bad file stops here, before the bus is touched
     try:
-        cfg, spec, socket_path, telemetry_dir = configured(
-            cfg, args.bus, args.socket, args.telemetry_dir
+        cfg, spec, socket_path, telemetry_dir, state_dir = configured(
+            cfg, args.bus, args.socket, args.telemetry_dir, args.state_dir
         )
     except BusSpecError as exc:
         print(f"kneectl run: {exc}", file=sys.stderr)
         return 2
     configure_logging(None if args.log_format == "auto" else args.log_format == "json")
-    daemon = Daemon(cfg, spec, socket_path, telemetry_dir)
+    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir)
     try:
         daemon.start()
     except StartupError as exc:
@@ -282,6 +285,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--telemetry-dir",
         help="where the run's telemetry CSV goes (default: config daemon.telemetry_dir)",
+    )
+    p.add_argument(
+        "--state-dir",
+        help="where a latched fault is kept across restarts (default: config daemon.state_dir)",
     )
     p.add_argument(
         "--log-format",

@@ -99,6 +99,7 @@ class Command(IntEnum):
     STOP = 5
     RESET = 6
     SHUTDOWN = 7  # the daemon's own (SIGTERM): safe stop, then leave the loop
+    RESTORE_FAULT = 8  # the daemon's own, at start-up: arg0 fault code, arg1 value (persist.py)
 
 
 # Which command the cycle takes in which state: the one table. The cycle checks against it
@@ -112,9 +113,11 @@ ALLOWED_IN: dict[Command, tuple[State, ...]] = {
     Command.STOP: (State.RUNNING,),
     Command.RESET: (State.FAULT,),
     Command.SHUTDOWN: tuple(State),
+    Command.RESTORE_FAULT: (State.READY,),
 }
+DAEMON_COMMANDS = (Command.SHUTDOWN, Command.RESTORE_FAULT)  # not on the control socket
 COMMAND_NAMES: dict[int, str] = {c: c.name.lower() for c in ALLOWED_IN}
-SOCKET_COMMANDS = {c.name.lower(): c for c in ALLOWED_IN if c != Command.SHUTDOWN}
+SOCKET_COMMANDS = {c.name.lower(): c for c in ALLOWED_IN if c not in DAEMON_COMMANDS}
 ALLOWED_MASKS = np.array([state_mask(ALLOWED_IN.get(c, ())) for c in Command], np.int64)
 
 RESULT_ACCEPTED = 1

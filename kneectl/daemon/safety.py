@@ -40,6 +40,7 @@ __all__ = [
     "FAULTS",
     "FAULT_TABLE",
     "REASON_KEYS",
+    "STARTUP_FAULTS",
     "Check",
     "Fault",
     "check_faults",
@@ -70,6 +71,8 @@ class Fault(IntEnum):
     SENSOR_NMT_STATE = 15
     BUS_SEND_FAILED = 16
     DRIVE_LEFT_OPERATION = 17
+    # not the cycle's: found at start-up in the state directory (kneectl/daemon/persist.py)
+    UNCLEAN_SHUTDOWN = 64
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,12 +137,19 @@ FAULT_TABLE = (
     FaultRow(Fault.SENSOR_NMT_STATE, "angle sensor left NMT operational", "heartbeat state"),
     FaultRow(Fault.BUS_SEND_FAILED, "sending on the bus failed", "frames"),
     FaultRow(Fault.DRIVE_LEFT_OPERATION, "drive left OPERATION ENABLED on its own", "statusword"),
+    FaultRow(
+        Fault.UNCLEAN_SHUTDOWN,
+        "the last run ended while torque was on (kill -9, crash, power loss)",
+        "s of torque on before the last sign of life",
+    ),
 )
 # code -> (reason, unit of the value, configured limit's name)
 FAULTS: dict[int, tuple[str, str, str]] = {
     row.fault: (row.text, row.unit, row.config_key) for row in FAULT_TABLE
 }
 REASON_KEYS: dict[int, str] = {row.fault: row.reason for row in FAULT_TABLE}
+# faults no check of the cycle latches: found at start-up (kneectl/daemon/persist.py)
+STARTUP_FAULTS = (Fault.UNCLEAN_SHUTDOWN,)
 
 
 def describe_fault(

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import os
 import signal
 import threading
 import time
@@ -29,7 +30,7 @@ from kneectl.bus.emcy import describe_error_code
 from kneectl.bus.layout import cycle_receive_cob_ids
 from kneectl.bus.nmt import state_name as nmt_state_name
 from kneectl.bus.spec import BusSpec, open_bus
-from kneectl.config import Config
+from kneectl.config import Config, DaemonConfig
 from kneectl.control.feasibility import admit_gait
 from kneectl.control.trajectory import gait_cycle_s
 from kneectl.daemon.engine import ControlLoop
@@ -41,14 +42,16 @@ from kneectl.daemon.layout import (
     RESULT_REFUSED_STATE,
     SOCKET_COMMANDS,
     STATE_NAMES,
+    TORQUE_STATES,
     Command,
     Event,
     State,
     status_reply,
 )
 from kneectl.daemon.notify import Notifier
+from kneectl.daemon.persist import StateDir, StateDirError, utc_text
 from kneectl.daemon.protocol import ProtocolError, Request, parse_request, reply_error, reply_ok
-from kneectl.daemon.safety import describe_fault
+from kneectl.daemon.safety import Fault, describe_fault
 from kneectl.daemon.server import ControlServer, SocketInUseError
 from kneectl.daemon.telemetry import TelemetryWriter, telemetry_path
 from kneectl.logs import get_logger
@@ -57,7 +60,7 @@ __all__ = ["Daemon", "StartupError"]
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
-
+MARKER_TOUCH_S = 1.0  # while torque is on, the torque marker's mtime is renewed this often
 
 
 class _TolerantListener(can.Listener):
@@ -76,11 +79,23 @@ class StartupError(RuntimeError):
 
 
 class Daemon:
-    def __init__(self, cfg: Config, bus: BusSpec, socket_path: str, telemetry_dir: Path) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        bus: BusSpec,
+        socket_path: str,
+        telemetry_dir: Path,
+        state_dir: Path | None = None,
+    ) -> None:
         self.cfg = cfg
         self.bus_spec = bus
         self.socket_path = socket_path
         self.telemetry_dir = telemetry_dir
+        self.state_dir_path = state_dir or Path(cfg.daemon.state_dir)
+        self.state: StateDir | None = None
+        self._restored: dict[str, Any] | None = None  # the fault found at start-up
+        self._restoring = False  # its FAULT event is the cycle's echo: not written again
+        self._last_touch = 0.0
         self.log = get_logger(component="daemon")
         self.notifier = Notifier()
         self.loop: ControlLoop | None = None
@@ -106,7 +121,11 @@ class Daemon:
         self.log.info(
             "control socket listening", path=self.socket_path, mode=cfg.daemon.socket_mode
         )
+        pending = self._open_state_dir()
         errno_ = native.lock_memory()
+        refusal = realtime_refusal(cfg.daemon, "mlockall", f"errno {errno_}") if errno_ else None
+        if refusal:
+            raise StartupError(refusal)
         if errno_:
             self.log.warning(
                 f"memory not locked (mlockall failed: errno {errno_}); pages of the cycle "
@@ -154,8 +173,13 @@ class Daemon:
             )
             for warning in rt.warnings:
                 self.log.warning(warning)
+            if not rt.scheduler.startswith("SCHED_FIFO"):
+                refusal = realtime_refusal(cfg.daemon, "SCHED_FIFO", rt.scheduler)
+            if refusal:
+                raise StartupError(refusal)
             bringup.start_nodes()
             self._wait_ready()
+            self._restore_fault(pending)
         except BringupError as exc:
             raise StartupError(str(exc)) from None
         finally:
@@ -164,6 +188,44 @@ class Daemon:
         gc.collect()
         gc.freeze()  # start-up's objects never need scanning again
         self.notifier.ready()
+
+    def _open_state_dir(self) -> dict[str, Any] | None:
+        """The state directory opened; the fault the last run left, if any (a torque marker
+        without a fault file becomes an ``unclean_shutdown`` fault file here)."""
+        try:
+            self.state = StateDir(self.state_dir_path)
+            fault = self.state.read_fault()
+            marker = self.state.read_marker()
+            if marker is not None and fault is None:
+                fault = unclean_shutdown_fault(marker)
+                self.state.write_fault(fault)  # first: a crash now must not lose it
+            if marker is not None:
+                self.log.warning("torque marker of the last run found", **marker)
+                self.state.clear_marker()
+        except StateDirError as exc:
+            raise StartupError(str(exc)) from None
+        except OSError as exc:
+            raise StartupError(f"state directory {self.state_dir_path}: {exc}") from None
+        if fault is not None:
+            self.log.error("fault of the last run", path=str(self.state.fault_path), **fault)
+        return fault
+
+    def _restore_fault(self, fault: dict[str, Any] | None) -> None:
+        """The cycle into FAULT with the fault the last run left (cleared only by reset)."""
+        assert self.loop is not None
+        if fault is None:
+            return
+        self._restored = fault
+        if self.loop.state() != State.READY:  # the cycle's own fault: the file stays too
+            return
+        self._restoring = True
+        result = self.loop.command(
+            Command.RESTORE_FAULT, float(fault["fault_code"]), float(fault["value"])
+        )
+        if not result.accepted:
+            self._restoring = False
+            self.log.error("could not restore the last run's fault", reason=result.reason)
+        self._pump_events()
 
     def _open_control_socket(self) -> ControlServer:
         dm = self.cfg.daemon
@@ -222,6 +284,9 @@ class Daemon:
             self._last_state = state
             self.notifier.status(self._status_line(st))
         now = time.monotonic()
+        if self.state and state in TORQUE_STATES and now - self._last_touch >= MARKER_TOUCH_S:
+            self.state.touch_marker()
+            self._last_touch = now
         if now - self._last_watchdog >= self.notifier.watchdog_interval_s:
             fresh_s = (native.monotonic_ns() - int(st["timing"]["last_cycle_ok_ns"])) * 1e-9
             if fresh_s < self.cfg.daemon.watchdog_stale_s:  # only while deadlines are met
@@ -243,12 +308,12 @@ class Daemon:
             t_s = round(float(row["t_s"]), 6)
             a, b, c, d = int(row["a"]), float(row["b"]), int(row["c"]), float(row["d"])
             if kind == Event.STATE:
-                self.log.info(
-                    "state", loop_time_s=t_s, old=STATE_NAMES[a], new=STATE_NAMES[int(b)]
-                )
+                self.log.info("state", loop_time_s=t_s, old=STATE_NAMES[a], new=STATE_NAMES[int(b)])
+                self._persist_state(a, int(b))
             elif kind == Event.FAULT:
                 fault = describe_fault(a, b, c, d)
                 self.log.error("fault", loop_time_s=t_s, **fault)
+                self._persist_fault(a, b, c, d, t_s)
             elif kind == Event.COMMAND:
                 self.log.info(
                     "command taken",
@@ -292,6 +357,47 @@ class Daemon:
                     final_abs_error_deg=round(math.degrees(b), 4),
                 )
 
+    # --- the state directory (kneectl/daemon/persist.py) ----------------------------------------
+
+    def _persist_fault(self, code: int, value: float, error: int, limit: float, t_s: float) -> None:
+        """The fault latched, into the state directory; then the torque marker goes."""
+        if self.state is None:
+            return
+        if self._restoring:  # the cycle's echo of the restored fault: its file is there
+            self._restoring = False
+            return
+        now = time.time()
+        record = {
+            "fault_code": code,
+            **describe_fault(code, value, error, limit),
+            "error_code": error,
+            "loop_time_s": t_s,
+            "time_unix_s": now,
+            "time_utc": utc_text(now),
+            "pid": os.getpid(),
+        }
+        try:
+            self.state.write_fault(record)
+            self.state.clear_marker()
+        except OSError as exc:  # the fault stands in the cycle; only its record is lost
+            self.log.error(
+                "could not write the fault to the state directory",
+                path=str(self.state.fault_path),
+                error=str(exc),
+            )
+
+    def _persist_state(self, old: int, new: int) -> None:
+        """Torque off cleanly (READY, STOPPED): no marker; a reset done: no fault file."""
+        if self.state is None or new not in (State.READY, State.STOPPED):
+            return
+        try:
+            self.state.clear_marker()
+            if old == State.RESETTING:
+                self.state.clear_fault()
+                self._restored = None
+        except OSError as exc:
+            self.log.error("could not update the state directory", error=str(exc))
+
     # --- requests ------------------------------------------------------------------------------
 
     def _handle_line(self, line: bytes) -> bytes:
@@ -307,6 +413,7 @@ class Daemon:
 
     def _execute(self, request: Request) -> bytes:
         assert self.loop is not None
+        self._pump_events()  # what a reply says has happened has been written down
         if request.cmd == "status":
             return reply_ok({"status": self.status()}, request.id)
         command = SOCKET_COMMANDS[request.cmd]
@@ -342,7 +449,16 @@ class Daemon:
         elif request.cmd == "jog":
             a0 = math.radians(float(args["target_deg"]))
             a1 = math.radians(float(args["speed_dps"]))
+        if command == Command.ENABLE and self.state is not None:
+            try:  # before the torque can come on: a crash from here on is found at the next start
+                self.state.mark_torque_on(os.getpid())
+            except OSError as exc:
+                return reply_error(
+                    "state_dir", f"enable: cannot write the torque marker: {exc}", request.id
+                )
         result = self.loop.command(command, a0, a1)
+        if command == Command.ENABLE and not result.accepted and self.state is not None:
+            self.state.clear_marker()
         if not result.accepted:
             now = self.status()["state"]
             kind = "state" if result.result == RESULT_REFUSED_STATE else "busy"
@@ -358,6 +474,13 @@ class Daemon:
         fault = None
         if cycle["state"] == State.FAULT or cycle["fault_code"]:
             fault = _fault(cycle)
+            restored = self._restored
+            if restored is not None and restored["fault_code"] == fault["reason_code"]:
+                fault.update(
+                    text=restored["text"], value=restored["value"], time_utc=restored["time_utc"]
+                )
+                fault["restored"] = True
+            fault.pop("reason_code")
         return {
             "state": fields.pop("state"),
             "motion": fields.pop("motion"),
@@ -399,22 +522,61 @@ class Daemon:
             )
         if self.server is not None:
             self.server.close()
+        if self.state is not None:
+            self.state.close()
         self.log.info("stopped")
 
 
 def _fault(cycle: Any) -> dict[str, object]:
     """The latched fault of a status snapshot's cycle record, described."""
-    return describe_fault(
-        int(cycle["fault_code"]),
-        float(cycle["fault_value"]),
-        int(cycle["fault_error_code"]),
-        float(cycle["fault_limit"]),
+    code = int(cycle["fault_code"])
+    return {
+        **describe_fault(
+            code,
+            float(cycle["fault_value"]),
+            int(cycle["fault_error_code"]),
+            float(cycle["fault_limit"]),
+        ),
+        "reason_code": code,
+    }
+
+
+def realtime_refusal(dm: DaemonConfig, what: str, got: str) -> str | None:
+    """Why the daemon refuses to start without ``what`` (None: the config lets it run)."""
+    if not dm.require_realtime:
+        return None
+    return (
+        f"no {what} ({got}) and daemon.require_realtime is true: the cycle's timing is not "
+        "guaranteed without it (docs/deployment.md; the bench profile etc/kneectl-bench.yaml "
+        "runs without)"
     )
 
 
+def unclean_shutdown_fault(marker: dict[str, Any]) -> dict[str, Any]:
+    """The fault file for a torque marker the last run left behind."""
+    on_s = float(marker.get("torque_on_unix_s", 0.0))
+    alive_s = float(marker.get("last_alive_unix_s", on_s))
+    fault = describe_fault(Fault.UNCLEAN_SHUTDOWN, max(0.0, alive_s - on_s), 0)
+    return {
+        "fault_code": int(Fault.UNCLEAN_SHUTDOWN),
+        **fault,
+        "text": f"{fault['text']}: torque on since {utc_text(on_s)}, last sign of life "
+        f"{utc_text(alive_s)} (pid {marker.get('pid')})",
+        "error_code": 0,
+        "loop_time_s": None,
+        "time_unix_s": alive_s,
+        "time_utc": utc_text(alive_s),
+        "pid": marker.get("pid"),
+    }
+
+
 def configured(
-    cfg: Config, bus: str | None, socket_path: str | None, telemetry_dir: str | None
-) -> tuple[Config, BusSpec, str, Path]:
+    cfg: Config,
+    bus: str | None,
+    socket_path: str | None,
+    telemetry_dir: str | None,
+    state_dir: str | None = None,
+) -> tuple[Config, BusSpec, str, Path, Path]:
     """The config with the command line's overrides applied (all checked before the bus)."""
     from kneectl.bus.spec import parse_bus
 
@@ -426,4 +588,5 @@ def configured(
         spec,
         socket_path or cfg.daemon.socket_path,
         Path(telemetry_dir or cfg.daemon.telemetry_dir),
+        Path(state_dir or cfg.daemon.state_dir),
     )

@@ -388,6 +388,17 @@ def take_command(  # pragma: no cover - jitted
             c.state = State.SHUTTING_DOWN
             c.state_cycles = 0
             mo.kind = Motion.NONE
+        elif cmd == Command.RESTORE_FAULT:  # latched before a restart (kneectl/daemon/persist.py)
+            c.state = State.FAULT
+            c.state_cycles = 0
+            c.fault_phase = 0
+            mo.kind = Motion.NONE
+            c.fault_code = int(arg0)
+            c.fault_value = arg1
+            c.fault_limit = np.nan
+            c.fault_error_code = 0
+            c.fault_time_s = t_s
+            push_event(events, t_s, Event.FAULT, c.fault_code, arg1, 0, np.nan)
     mb.result = result
     compiler_barrier()  # the result before the acknowledgement the caller waits for
     mb.ack_seq = seq

@@ -110,9 +110,7 @@ def daemon_config(tmp_path: Path, edits: dict[str, Any] | None = None) -> Path:
     if os.environ.get("KNEECTL_TEST_NO_RT"):
         timing["daemon.realtime_priority"] = 0
     out = tmp_path / "kneectl.yaml"
-    out.write_text(
-        edited_yaml(BENCH_PROFILE, {**tolerant(timing), **(edits or {})})
-    )
+    out.write_text(edited_yaml(BENCH_PROFILE, {**tolerant(timing), **(edits or {})}))
     return out
 
 
@@ -206,14 +204,18 @@ def running_daemon(
     edits: dict[str, Any] | None = None,
     env: dict[str, str] | None = None,
     wait_ready: bool = True,
+    state_dir: Path | None = None,
+    comes_up_in: str = "READY",
 ) -> Iterator[DaemonProcess]:
+    """``state_dir``: the fault latch's (default: tmp_path/state, so a second run in the same
+    tmp_path finds the first's fault); ``comes_up_in``: the state start-up must end in."""
     config = daemon_config(tmp_path, edits)
     socket_path = str(tmp_path / "control.sock")
     telemetry_dir = tmp_path / "telemetry"
     log_path = tmp_path / "daemon.log"
     log = log_path.open("wb")
     proc = subprocess.Popen(
-        daemon_argv(config, spec, socket_path, telemetry_dir),
+        daemon_argv(config, spec, socket_path, telemetry_dir, state_dir or tmp_path / "state"),
         stdout=log,
         stderr=subprocess.STDOUT,
         cwd=REPO_ROOT,
@@ -237,7 +239,7 @@ def running_daemon(
                     f"kneectl run did not come up in {START_TIMEOUT_S} s:\n{daemon.log()}"
                 )
             time.sleep(0.05)
-        if wait_ready and status is not None and status["state"] != "READY":
+        if wait_ready and status is not None and status["state"] != comes_up_in:
             raise RuntimeError(
                 f"kneectl run came up in {status['state']}: {status['fault']}\n{daemon.log()}"
             )

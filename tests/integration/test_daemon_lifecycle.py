@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import resource
+import shutil
 import signal
 import socket
 import subprocess
@@ -12,10 +15,15 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
+from kneectl.bus import cia402
 from kneectl.bus.spec import BusSpec
+from kneectl.daemon.cli import daemon_argv
 from tests.busutil import REPO_ROOT, SimProcess, sync_period_s
 from tests.integration.daemon_util import (
     DRIVE_EMCY,
+    DRIVE_RPDO1,
     MASTER_HEARTBEAT,
     SYNC,
     daemon_config,
@@ -49,6 +57,38 @@ def test_bad_config_is_refused_before_the_bus_is_touched(bus_spec: BusSpec, tmp_
     assert "limits.velocity_max_dps" in proc.stderr and "Traceback" not in proc.stderr
     assert frames == []  # not a single frame on the bus
     assert not (tmp_path / "s.sock").exists()
+
+
+@pytest.mark.skipif(
+    os.geteuid() == 0 and not shutil.which("setpriv"), reason="root without setpriv gets SCHED_FIFO"
+)
+def test_no_sched_fifo_refuses_the_exoskeletons_config(
+    firmware_sim: SimProcess, tmp_path: Path
+) -> None:
+    """daemon.require_realtime (etc/kneectl.yaml: true): no SCHED_FIFO, no start (and no
+    torque); RLIMIT_RTPRIO 0, and for root no CAP_SYS_NICE, make sure there is none."""
+    config = daemon_config(
+        tmp_path, {"daemon.require_realtime": True, "daemon.realtime_priority": 80}
+    )
+    argv = daemon_argv(
+        config, firmware_sim.spec, tmp_path / "c.sock", tmp_path / "t", tmp_path / "state"
+    )
+    if os.geteuid() == 0:
+        argv = ["setpriv", "--bounding-set=-sys_nice", "--", *argv]
+    with watching(firmware_sim.spec) as watch:
+        proc = subprocess.run(
+            argv,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=REPO_ROOT,
+            preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)),
+        )
+        frames = watch.frames(DRIVE_RPDO1)
+    assert proc.returncode == 1, proc.stderr
+    assert "no SCHED_FIFO" in proc.stderr and "require_realtime" in proc.stderr
+    assert all(int.from_bytes(f.data[:2], "little") != cia402.CW_ENABLE_OPERATION for f in frames)
+    assert not (tmp_path / "c.sock").exists()
 
 
 def test_bad_bus_argument_is_refused(tmp_path: Path) -> None:

@@ -206,6 +206,30 @@ EXOSKELETON_HEARTBEAT_LIMIT = {
 OVERRUNS_DO_NOT_END_THE_RUN = {"limits.overruns_in_row": 1000}
 
 
+@pytest.mark.daemon_edits(EXOSKELETON_PDO_LIMIT)
+def test_a_latched_fault_survives_sigterm_and_a_restart_until_reset(
+    rig: Rig, firmware_sim: SimProcess, tmp_path: Path
+) -> None:
+    """BRIEF §4: a fault survives a restart (written to the state directory)."""
+    rig.enable()
+    rig.trip(DRIVE, DROP_TPDOS, SHIPPED.limits.pdo_missing_cycles, "drive_pdo_missing")
+    rig.watch.inject(DRIVE, DROP_TPDOS, 0)
+    before = rig.daemon.status()["fault"]
+    assert rig.daemon.stop(signal.SIGTERM) == 0
+    edits = EXOSKELETON_PDO_LIMIT
+    with running_daemon(firmware_sim.spec, tmp_path, edits=edits, comes_up_in="FAULT") as again:
+        fault = again.status()["fault"]
+        assert fault["reason"] == "drive_pdo_missing" and fault["restored"], fault
+        assert fault["text"] == before["text"] and fault["value"] == before["value"]
+        refused = again.command("enable")
+        assert not refused["ok"] and refused["error"] == "state", refused
+        again.wait_for(lambda s: abs(s["velocity_dps"]) < 2.0, 30.0, "the leg at rest")
+        assert again.command("reset")["ok"]
+        again.wait_state("READY")
+    with running_daemon(firmware_sim.spec, tmp_path, edits=edits) as third:  # the file is gone
+        assert third.status()["fault"] is None
+
+
 @needs_fast_loop
 def test_angle_outside_the_hard_limits(rig: Rig) -> None:
     rig.enable(hold_deg=30.0)

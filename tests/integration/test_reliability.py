@@ -170,7 +170,7 @@ def test_sigkill_then_restart(firmware_sim: SimProcess, tmp_path: Path, point: s
     with watching(firmware_sim.spec) as watch:
         log = (tmp_path / "killed.log").open("wb")
         proc = subprocess.Popen(
-            daemon_argv(config, firmware_sim.spec, socket_path, telemetry),
+            daemon_argv(config, firmware_sim.spec, socket_path, telemetry, tmp_path / "state"),
             stdout=log,
             stderr=subprocess.STDOUT,
             cwd=REPO_ROOT,
@@ -232,10 +232,29 @@ def test_sigkill_then_restart(firmware_sim: SimProcess, tmp_path: Path, point: s
         # systemd restarts it after RestartSec; by then a leg let go of has fallen and come to
         # rest (read over SDO from the sensor: there is no SYNC now, so no PDO)
         _wait_for_rest(watch)
-        # restarted on the same bus and socket: READY, and it stays there by itself
+        # restarted on the same bus, socket and state directory: killed with torque on, it
+        # comes up in FAULT (unclean_shutdown, BRIEF §4) and refuses to enable until a reset;
+        # killed without torque, READY; either way it stays there by itself
         (tmp_path / "restart").mkdir()
         restart_mark = watch.mark()
-        with running_daemon(firmware_sim.spec, tmp_path / "restart") as again:
+        torque_was_on = point in ("enabled", "gait")
+        with running_daemon(
+            firmware_sim.spec,
+            tmp_path / "restart",
+            state_dir=tmp_path / "state",
+            comes_up_in="FAULT" if torque_was_on else "READY",
+        ) as again:
+            if torque_was_on:
+                fault = again.status()["fault"]
+                assert fault["reason"] == "unclean_shutdown" and fault["restored"], fault
+                assert f"pid {proc.pid}" in fault["text"], fault
+                refused = again.command("enable")
+                assert not refused["ok"] and refused["error"] == "state", refused
+                time.sleep(1.0)
+                assert again.status()["state"] == "FAULT"
+                assert again.command("reset")["ok"]
+                again.wait_state("READY")
+                assert (tmp_path / "state" / "fault.json").exists() is False
             status = again.status()
             assert status["state"] == "READY", status
             time.sleep(1.0)

@@ -251,9 +251,11 @@ def test_the_bench_profile_is_the_shipped_config_but_for_its_tolerances() -> Non
         "limits.overruns_in_row",
         "limits.heartbeat_lost_periods",
         "daemon.drive_heartbeat_consumer_ms",
+        "daemon.require_realtime",
     }
     for key in changed:  # each one loosens the exoskeleton's value, and says why in its line
-        assert _flatten(bench)[key] > _flatten(shipped)[key], key
+        b, s = _flatten(bench)[key], _flatten(shipped)[key]
+        assert (s and not b) if isinstance(b, bool) else b > s, key
     lines = BENCH_PROFILE.read_text().splitlines()
     for key in changed:
         leaf = key.split(".")[-1]
@@ -303,3 +305,12 @@ def test_the_bit_rate_is_the_one_the_interface_is_set_to() -> None:
     assert rate is not None
     bits = int(rate.group(1)) * {"": 1, "k": 1000, "M": 1_000_000}[rate.group(2)]
     assert load_config(SOURCE_TREE_CONFIG).bus.bitrate == bits
+
+
+def test_the_exoskeleton_requires_real_time_and_the_bench_profile_does_not() -> None:
+    from kneectl.config import BENCH_PROFILE, SOURCE_TREE_CONFIG, load_config
+
+    assert load_config(SOURCE_TREE_CONFIG).daemon.require_realtime
+    assert not load_config(BENCH_PROFILE).daemon.require_realtime
+    with pytest.raises(ConfigError, match=r"daemon\.require_realtime"):
+        parse_config(edited("daemon.realtime_priority", 0))

@@ -89,8 +89,13 @@ def simulation_cycles(cfg: Config) -> Any:
 
 
 def configured(cfg: Config) -> Any:
-    _cfg, spec, socket_path, telemetry_dir = service.configured(cfg, None, None, None)
-    return (str(spec), socket_path, str(telemetry_dir))
+    _cfg, spec, socket_path, telemetry_dir, state_dir = service.configured(cfg, None, None, None)
+    return (str(spec), socket_path, str(telemetry_dir), str(state_dir))
+
+
+def realtime_required(cfg: Config) -> Any:
+    """Whether start-up refuses a cycle thread that got no SCHED_FIFO."""
+    return service.realtime_refusal(cfg.daemon, "SCHED_FIFO", "SCHED_OTHER")
 
 
 def requests(cfg: Config) -> Any:
@@ -278,6 +283,8 @@ PROBES: dict[str, Probe | str] = {
     "simulator.monitor_period_s": monitor_reads_its_period,
     "daemon.socket_path": configured,
     "daemon.telemetry_dir": configured,
+    "daemon.state_dir": configured,
+    "daemon.require_realtime": realtime_required,
     "daemon.socket_mode": "control_socket",
     "daemon.socket_group": "control_socket",
     "daemon.telemetry_ring_s": telemetry_rows,
@@ -302,6 +309,7 @@ CHANGED: dict[str, Any] = {
     "bus.channel": "239.74.163.2",
     "daemon.socket_path": "/run/kneectl/other.sock",
     "daemon.telemetry_dir": "/var/lib/kneectl/other",
+    "daemon.state_dir": "/var/lib/kneectl-other",
     "daemon.socket_mode": "0600",
     "daemon.socket_group": "daemon",
     "daemon.cpu": 0,

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from kneectl.bus import cia402
 from kneectl.config import Config, load_config
-from kneectl.daemon import stages
+from kneectl.daemon import safety, stages
 from kneectl.daemon.layout import GOT_ALL, GOT_SENSOR, GOT_TPDO1, Event, State
 from kneectl.daemon.safety import (
     CHECK_STATES,
@@ -170,7 +170,8 @@ def tripped_rows(rig: Rig) -> set[Check]:
 
 def test_the_check_table_has_every_check_once_and_every_fault_a_check() -> None:
     assert sorted(ORDER) == list(Check)
-    assert {row.fault for row in CHECKS} == {row.fault for row in FAULT_TABLE}
+    cycle_faults = {row.fault for row in FAULT_TABLE} - set(safety.STARTUP_FAULTS)
+    assert {row.fault for row in CHECKS} == cycle_faults
     assert set(TRIP) == set(Check)
 
 

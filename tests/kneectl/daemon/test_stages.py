@@ -33,6 +33,7 @@ from kneectl.daemon.layout import (
     State,
     status_reply,
 )
+from kneectl.daemon.safety import Fault
 from tests.kneectl.daemon.cycle_rig import Rig, frame
 
 OPERATION_ENABLED_SW = 0x0237
@@ -263,6 +264,7 @@ def test_measure_notes_each_node_once_operational(rig: Rig) -> None:
         (Command.STOP, {State.RUNNING}),
         (Command.RESET, {State.FAULT}),
         (Command.SHUTDOWN, set(range(len(STATE_NAMES)))),
+        (Command.RESTORE_FAULT, {State.READY}),
     ],
 )
 def test_command_rules(cmd: int, allowed: set[int]) -> None:
@@ -279,6 +281,7 @@ AFTER = {
     Command.STOP: (State.STOPPING, Motion.NONE),
     Command.RESET: (State.RESETTING, Motion.NONE),
     Command.SHUTDOWN: (State.SHUTTING_DOWN, Motion.NONE),
+    Command.RESTORE_FAULT: (State.FAULT, Motion.NONE),
 }
 
 
@@ -309,6 +312,21 @@ def test_every_command_in_every_state(cfg: Config, cmd: Command, state: State) -
     # the same seq again is no new command
     stages.take_command(rig.p, rig.mb, rig.c, rig.m, rig.rx, rig.mo, rig.ctl, 5, 1.0, rig.events)
     assert len(rig.event_rows(Event.COMMAND)) == 1
+
+
+def test_restore_fault_latches_the_last_runs_fault_and_reset_clears_it(cfg: Config) -> None:
+    rig = Rig(cfg)
+    rig.c["state"] = State.READY
+    code = int(Fault.UNCLEAN_SHUTDOWN)
+    assert _command(rig, Command.RESTORE_FAULT, float(code), 12.5, t_s=3.0) == RESULT_ACCEPTED
+    c = rig.c
+    assert (c["state"], c["fault_code"], c["fault_value"], c["fault_phase"]) == (
+        State.FAULT, code, 12.5, 0
+    )
+    (fault,) = rig.event_rows(Event.FAULT)
+    assert (fault["a"], fault["b"], fault["c"]) == (code, 12.5, 0)
+    assert _command(rig, Command.ENABLE) == RESULT_REFUSED_STATE
+    assert _command(rig, Command.RESET) == RESULT_ACCEPTED and rig.c["fault_code"] == 0
 
 
 def _command(rig: Rig, cmd: Command, arg0: float = 0.0, arg1: float = 0.0, t_s: float = 1.0) -> int:
