@@ -148,7 +148,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             f"enabled, holding {status['angle_deg']:.2f}°; {args.cycles} gait cycles at "
             f"{args.speed_kph:g} km/h ({cycle_s:.2f} s each)"
         )
-        reply = client.request({"cmd": "gait", "speed_kph": args.speed_kph, "cycles": args.cycles})
+        # detached: the demo is a script; `kneectl gait` is the attached way (docs/daemon.md)
+        gait = {"cmd": "gait", "speed_kph": args.speed_kph, "cycles": args.cycles}
+        reply = client.request({**gait, "detach": True})
         if not reply["ok"]:
             print(f"gait refused: {reply['message']}", file=sys.stderr)
             client.request({"cmd": "disable"})

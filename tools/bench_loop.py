@@ -219,7 +219,7 @@ def run_daemon(
             assert reply["ok"], reply
             time.sleep(0.5)
             cycles = math.ceil(seconds / 2.8) + 1
-            reply = call({"cmd": "gait", "speed_kph": 1.0, "cycles": cycles})
+            reply = call({"cmd": "gait", "speed_kph": 1.0, "cycles": cycles, "detach": True})
             assert reply["ok"], reply
             stop = threading.Event()
             helpers: list[threading.Thread] = []

@@ -180,7 +180,8 @@ def main() -> int:
                 status = client.request({"cmd": "status"})["status"]
                 gait_of_status = gaits  # the gait this status belongs to (before a new one)
                 if status["state"] == "ENABLED":
-                    reply = client.request({"cmd": "gait", "speed_kph": 1.0, "cycles": 20})
+                    gait = {"cmd": "gait", "speed_kph": 1.0, "cycles": 20, "detach": True}
+                    reply = client.request(gait)
                     gaits += int(reply["ok"])
                 samples.append(
                     {

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from kneectl.daemon.client import Client, DaemonUnavailableError
+from kneectl.daemon.client import Client, DaemonUnavailableError, request
 
 __all__ = ["daemon_argv", "register"]
 
@@ -195,49 +195,125 @@ def _simple(name: str) -> Any:
     return run
 
 
+KEEPALIVE_S = 0.05  # the lease (protocol.LEASE_S, 200 ms) survives three lost in a row
+EXIT_INTERRUPTED = 130
+
+
+def _gait_line(s: dict[str, Any]) -> str:
+    error = s.get("tracking_max_abs_error_deg")
+    last = "" if error is None else f", max |e| last cycle {error:.3f}°"
+    return (
+        f"gait: {s['gait_cycles_done']}/{s['gait_cycles_total']} cycles "
+        f"({s['motion'] or s['state']}){last}, angle {s['angle_deg']:.1f}°"
+    )
+
+
+def _jog_line(target_deg: float) -> Any:
+    def line(s: dict[str, Any]) -> str:
+        return (
+            f"jog to {target_deg:.2f}°: angle {s['angle_deg']:7.2f}°, "
+            f"desired {s['desired_deg']:7.2f}° ({s['state']})"
+        )
+
+    return line
+
+
+def _follow(client: Client, line_of: Any, what: str) -> dict[str, Any] | int:
+    """Stay attached to a motion: a keepalive every KEEPALIVE_S (which renews the lease and
+    brings the status), a progress line (rewritten in place on a terminal; on a pipe, a line
+    each time the gait's cycle count, the motion or the state changes), until the motion is
+    over. Ctrl-C: `stop` (the run-out), exit status 130. Returns the last status."""
+    tty = sys.stdout.isatty()
+    shown: tuple[object, ...] | None = None
+    try:
+        while True:
+            s: dict[str, Any] = client.request({"cmd": "keepalive"})["status"]
+            text = line_of(s)
+            if tty:
+                sys.stdout.write("\r" + text + "   ")
+                sys.stdout.flush()
+            elif (key := (s["state"], s["motion"], s["gait_cycles_done"])) != shown:
+                shown = key
+                print(text, flush=True)
+            if s["state"] not in ("RUNNING", "STOPPING"):
+                if tty:
+                    sys.stdout.write("\n")
+                return s
+            time.sleep(KEEPALIVE_S)
+    except KeyboardInterrupt:
+        client.close()  # the daemon stops a motion whose connection closed, in any case
+        try:
+            reply = request(client.path, {"cmd": "stop"})
+            word = "stopping" if reply.get("ok") else f"stop: {reply.get('message')}"
+        except (DaemonUnavailableError, OSError) as exc:
+            word = f"stop not confirmed ({exc})"
+        print(f"\n{what} interrupted: {word}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _start_motion(args: argparse.Namespace, body: dict[str, Any]) -> Client | int:
+    """Connect and ask for the motion: the connection, or the exit status of a refusal."""
+    client = _connect(args)
+    if isinstance(client, int):
+        return client
+    if args.detach:
+        body["detach"] = True
+    reply = client.request(body)
+    if not reply.get("ok"):
+        client.close()
+        print(
+            f"kneectl {body['cmd']}: {reply.get('message')} [{reply.get('error')}]",
+            file=sys.stderr,
+        )
+        return EXIT_REFUSED
+    return client
+
+
+def _ended(s: dict[str, Any], what: str) -> int:
+    if s["state"] == "FAULT":
+        print(f"{what}: FAULT: {s['fault']['text'] if s['fault'] else '?'}", file=sys.stderr)
+        return EXIT_REFUSED
+    return 0
+
+
 def _cmd_gait(args: argparse.Namespace) -> int:
-    code, reply = _call(args, {"cmd": "gait", "speed_kph": args.speed_kph, "cycles": args.cycles})
-    if reply is not None and code == 0:
-        print(f"gait: {args.cycles} cycles at {args.speed_kph:g} km/h started")
-    return code
+    body = {"cmd": "gait", "speed_kph": args.speed_kph, "cycles": args.cycles}
+    client = _start_motion(args, body)
+    if isinstance(client, int):
+        return client
+    with client:
+        if args.detach:
+            print(f"gait: {args.cycles} cycles at {args.speed_kph:g} km/h started (detached)")
+            return 0
+        last = _follow(client, _gait_line, "gait")
+    if isinstance(last, int):
+        return last
+    done = last["gait_cycles_done"] == args.cycles and last["state"] == "ENABLED"
+    print(f"gait: {last['gait_cycles_done']}/{args.cycles} cycles, now {last['state']}")
+    return _ended(last, "gait") or (0 if done else EXIT_REFUSED)
 
 
 def _cmd_jog(args: argparse.Namespace) -> int:
     body: dict[str, Any] = {"cmd": "jog", "target_deg": args.to}
     if args.speed is not None:
         body["speed_dps"] = args.speed
-    client = _connect(args)
+    client = _start_motion(args, body)
     if isinstance(client, int):
         return client
     with client:
-        reply = client.request(body)
-        if not reply.get("ok"):
-            print(f"kneectl jog: {reply.get('message')} [{reply.get('error')}]", file=sys.stderr)
-            return EXIT_REFUSED
-        try:
-            while True:
-                s = client.request({"cmd": "status"})["status"]
-                sys.stdout.write(
-                    f"\rjog to {args.to:.2f}°: angle {s['angle_deg']:7.2f}°, "
-                    f"desired {s['desired_deg']:7.2f}° ({s['state']})   "
-                )
-                sys.stdout.flush()
-                if s["state"] != "RUNNING":
-                    break
-                time.sleep(0.05)
-            time.sleep(0.2)  # let it settle on the hold
-            s = client.request({"cmd": "status"})["status"]
-            print(
-                f"\rjog to {args.to:.2f}°: {s['state']} at {s['angle_deg']:.2f}° "
-                f"(error {s['angle_deg'] - args.to:+.2f}°)" + " " * 20
-            )
-            return 0 if s["state"] == "ENABLED" else EXIT_REFUSED
-        except KeyboardInterrupt:
-            stop = client.request({"cmd": "stop"})
-            s = client.request({"cmd": "status"})["status"]
-            word = "stopping" if stop.get("ok") else f"stop refused: {stop.get('message')}"
-            print(f"\njog interrupted: {word} at {s['angle_deg']:.2f}°")
-            return 130
+        if args.detach:
+            print(f"jog to {args.to:.2f}° started (detached)")
+            return 0
+        last = _follow(client, _jog_line(args.to), "jog")
+        if isinstance(last, int):
+            return last
+        time.sleep(0.2)  # let it settle on the hold
+        s = client.request({"cmd": "status"})["status"]
+    print(
+        f"jog to {args.to:.2f}°: {s['state']} at {s['angle_deg']:.2f}° "
+        f"(error {s['angle_deg'] - args.to:+.2f}°)"
+    )
+    return _ended(s, "jog") or (0 if s["state"] == "ENABLED" else EXIT_REFUSED)
 
 
 # --- plot ---------------------------------------------------------------------------------------
@@ -314,16 +390,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         _add_socket(p)
         p.set_defaults(func=_simple(name))
 
-    p = sub.add_parser("gait", help="walk the normal-gait trajectory")
+    detach_help = (
+        "start it and leave (scripted use; logged): without this the command stays attached, "
+        "shows progress and holds the motion's lease, and the motion stops when it goes"
+    )
+    p = sub.add_parser("gait", help="walk the normal-gait trajectory (attached: Ctrl-C stops)")
     _add_socket(p)
     p.add_argument("--speed-kph", type=float, required=True)
     p.add_argument("--cycles", type=int, required=True)
+    p.add_argument("--detach", action="store_true", help=detach_help)
     p.set_defaults(func=_cmd_gait)
 
     p = sub.add_parser("jog", help="move to an angle (minimum jerk) and hold it")
     _add_socket(p)
     p.add_argument("--to", type=float, required=True, metavar="DEG")
     p.add_argument("--speed", type=float, metavar="DPS", help="peak speed, °/s")
+    p.add_argument("--detach", action="store_true", help=detach_help)
     p.set_defaults(func=_cmd_jog)
 
     p = sub.add_parser(

@@ -7,6 +7,12 @@ Requests (``"id"`` is optional and echoed in the reply)::
     {"cmd": "gait", "speed_kph": 1.0, "cycles": 3}
     {"cmd": "jog", "target_deg": 30.0, "speed_dps": 20.0}     (speed_dps optional)
     {"cmd": "stop"}              {"cmd": "reset"}
+    {"cmd": "keepalive"}         (the motion's lease; answered with the status)
+
+A gait or jog belongs to the connection that asked for it: it holds a lease, renewed by
+each request it sends, which must come at least every LEASE_S (keepalive when it has
+nothing else to ask); a lapse or a closed connection brings the motion to the ``stop``
+run-out. ``"detach": true`` on gait or jog asks for none (scripted use; logged).
 
 Replies: ``{"ok": true, ...}`` or ``{"ok": false, "error": "<kind>", "message": "<text>"}``.
 :func:`parse_request` checks everything that does not depend on the daemon's state. The
@@ -25,19 +31,22 @@ from typing import Any
 
 from kneectl.config import Config
 
-__all__ = ["MAX_LINE_BYTES", "ProtocolError", "Request", "parse_request"]
+__all__ = ["LEASE_S", "MAX_LINE_BYTES", "QUERIES", "ProtocolError", "Request", "parse_request"]
 
 MAX_LINE_BYTES = 4096
+LEASE_S = 0.2  # BRIEF §4: a motion's client silent this long has let go of it
+QUERIES = ("status", "keepalive")  # answered by the daemon; no command for the cycle
 
 COMMANDS: dict[str, dict[str, tuple[type, bool]]] = {
     # command -> field -> (type, required)
     "status": {},
+    "keepalive": {},
     "enable": {},
     "disable": {},
     "stop": {},
     "reset": {},
-    "gait": {"speed_kph": (float, True), "cycles": (int, True)},
-    "jog": {"target_deg": (float, True), "speed_dps": (float, False)},
+    "gait": {"speed_kph": (float, True), "cycles": (int, True), "detach": (bool, False)},
+    "jog": {"target_deg": (float, True), "speed_dps": (float, False), "detach": (bool, False)},
 }
 
 
@@ -62,6 +71,12 @@ def _reject_constant(name: str) -> float:
 
 
 def _number(cmd: str, name: str, value: Any, kind: type) -> float | int:
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ProtocolError(
+                "bad_type", f"{cmd}: {name} must be true or false, got {json.dumps(value)}"
+            )
+        return value
     if isinstance(value, bool) or not isinstance(value, int | float):
         word = "a whole number" if kind is int else "a number"
         raise ProtocolError("bad_type", f"{cmd}: {name} must be {word}, got {json.dumps(value)}")

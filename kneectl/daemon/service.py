@@ -16,7 +16,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,9 +50,16 @@ from kneectl.daemon.layout import (
 )
 from kneectl.daemon.notify import Notifier
 from kneectl.daemon.persist import StateDir, StateDirError, utc_text
-from kneectl.daemon.protocol import ProtocolError, Request, parse_request, reply_error, reply_ok
+from kneectl.daemon.protocol import (
+    LEASE_S,
+    ProtocolError,
+    Request,
+    parse_request,
+    reply_error,
+    reply_ok,
+)
 from kneectl.daemon.safety import Fault, describe_fault
-from kneectl.daemon.server import ControlServer, SocketInUseError
+from kneectl.daemon.server import ControlServer, Peer, SocketInUseError
 from kneectl.daemon.telemetry import TelemetryWriter, telemetry_path
 from kneectl.logs import get_logger
 
@@ -78,6 +85,21 @@ class StartupError(RuntimeError):
     """The daemon could not start; nothing was enabled. The message says why."""
 
 
+# who may do what on the control socket (docs/daemon.md, "Who may command"): any permitted
+# peer may stop and disable, always; while a motion's lease is held, every other command of
+# another peer is refused
+ALWAYS_ALLOWED = ("status", "keepalive", "stop", "disable")
+
+
+@dataclass
+class Lease:
+    """The motion under way belongs to ``peer`` while it renews this (protocol.LEASE_S)."""
+
+    peer: Peer
+    motion: str
+    renewed_s: float
+
+
 class Daemon:
     def __init__(
         self,
@@ -96,6 +118,7 @@ class Daemon:
         self._restored: dict[str, Any] | None = None  # the fault found at start-up
         self._restoring = False  # its FAULT event is the cycle's echo: not written again
         self._last_touch = 0.0
+        self._lease: Lease | None = None
         self.log = get_logger(component="daemon")
         self.notifier = Notifier()
         self.loop: ControlLoop | None = None
@@ -231,7 +254,12 @@ class Daemon:
         dm = self.cfg.daemon
         try:
             return ControlServer(
-                self.socket_path, int(dm.socket_mode, 8), dm.socket_group, self._handle_line
+                self.socket_path,
+                int(dm.socket_mode, 8),
+                dm.socket_group,
+                self._handle_line,
+                on_close=self._peer_gone,
+                log=lambda msg, fields: self.log.error(msg, **fields),
             )
         except (SocketInUseError, OSError, KeyError) as exc:
             raise StartupError(f"control socket {self.socket_path}: {exc}") from None
@@ -268,6 +296,7 @@ class Daemon:
         while not self._stop_requested.is_set():
             self.server.poll(0.02)
             self._pump_events()
+            self._tend_lease()
             self._tend_systemd()
             if not self.loop.running:
                 self.log.error("control cycle ended unexpectedly", error=repr(self.loop.exit_error))
@@ -400,22 +429,44 @@ class Daemon:
 
     # --- requests ------------------------------------------------------------------------------
 
-    def _handle_line(self, line: bytes) -> bytes:
+    def _handle_line(self, line: bytes, peer: Peer | None = None) -> bytes:
+        """One request line of ``peer`` (None: an in-process caller, which has no
+        connection to hold a lease with)."""
         try:
             request = parse_request(line, self.cfg)
         except ProtocolError as exc:
             return reply_error(exc.kind, exc.message)
+        lease = self._lease
+        if lease is not None and peer is not None and lease.peer.id == peer.id:
+            lease.renewed_s = time.monotonic()  # any request of the holder renews it
         try:
-            return self._execute(request)
+            return self._execute(request, peer)
         except Exception as exc:  # never let a request take the daemon down
             self.log.exception("request failed", cmd=request.cmd)
             return reply_error("internal", f"{type(exc).__name__}: {exc}", request.id)
 
-    def _execute(self, request: Request) -> bytes:
+    def _execute(self, request: Request, peer: Peer | None) -> bytes:
         assert self.loop is not None
         self._pump_events()  # what a reply says has happened has been written down
+        lease = self._lease
+        held = lease is not None and peer is not None and lease.peer.id == peer.id
         if request.cmd == "status":
             return reply_ok({"status": self.status()}, request.id)
+        if request.cmd == "keepalive":
+            return reply_ok({"lease": held, "status": self.status()}, request.id)
+        if lease is not None and not held and request.cmd not in ALWAYS_ALLOWED:
+            return reply_error(
+                "busy",
+                f"{request.cmd}: the {lease.motion} under way belongs to another client "
+                f"(pid {lease.peer.pid}); stop or disable may end it",
+                request.id,
+            )
+        args = dict(request.args)
+        detach = bool(args.pop("detach", False))
+        if request.cmd in ("gait", "jog") and peer is None and not detach:
+            return reply_error(
+                "bad_request", f"{request.cmd}: without a connection, only detached", request.id
+            )
         command = SOCKET_COMMANDS[request.cmd]
         allowed = [s.name for s in ALLOWED_IN[command]]
         state = self.status()["state"]
@@ -425,7 +476,6 @@ class Daemon:
                 f"{request.cmd} is not allowed in {state} (allowed in: {', '.join(allowed)})",
                 request.id,
             )
-        args = request.args
         a0 = a1 = 0.0
         if request.cmd == "gait":
             # nothing moves for a gait the axis cannot follow (BRIEF §2): its predicted peak
@@ -463,8 +513,49 @@ class Daemon:
             now = self.status()["state"]
             kind = "state" if result.result == RESULT_REFUSED_STATE else "busy"
             return reply_error(kind, f"{request.cmd}: {result.reason} ({now})", request.id)
-        self.log.info("request", cmd=request.cmd, **{k: v for k, v in args.items()})
+        who = {"pid": peer.pid, "uid": peer.uid} if peer is not None else {"pid": None}
+        self.log.info("request", cmd=request.cmd, **args, **who)
+        if request.cmd in ("gait", "jog"):
+            if detach:
+                self.log.warning("motion detached: no lease, it runs to its end", **who)
+            else:
+                assert peer is not None
+                self._lease = Lease(peer, request.cmd, time.monotonic())
         return reply_ok({"cmd": request.cmd, "status": self.status()}, request.id)
+
+    # --- the motion's lease (BRIEF §4: a motion belongs to the client that asked for it) ----
+
+    def _tend_lease(self) -> None:
+        """A lapsed lease stops its motion; one whose motion is over is dropped."""
+        lease = self._lease
+        if lease is None:
+            return
+        assert self.loop is not None
+        if self.loop.state() != State.RUNNING:  # done, stopping, disabled or in FAULT
+            self._lease = None
+            return
+        silent_s = time.monotonic() - lease.renewed_s
+        if silent_s > LEASE_S:
+            self._end_lease(lease, f"no request for {silent_s * 1000:.0f} ms")
+
+    def _peer_gone(self, peer: Peer) -> None:
+        lease = self._lease
+        if lease is not None and lease.peer.id == peer.id:
+            self._end_lease(lease, "its connection closed")
+
+    def _end_lease(self, lease: Lease, why: str) -> None:
+        """The motion to the ``stop`` run-out (the socket's own stop)."""
+        assert self.loop is not None
+        self._lease = None
+        result = self.loop.command(Command.STOP)
+        self.log.warning(
+            "motion lease lapsed: stopping",
+            motion=lease.motion,
+            why=why,
+            pid=lease.peer.pid,
+            stop_taken=result.accepted,
+            state=STATE_NAMES[self.loop.state()],
+        )
 
     def status(self) -> dict[str, Any]:
         assert self.loop is not None

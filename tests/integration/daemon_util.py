@@ -135,6 +135,10 @@ class DaemonProcess:
         return status
 
     def command(self, cmd: str, **args: Any) -> dict[str, Any]:
+        """A command; a gait or jog detached unless ``detach=False`` is given (the tests poll
+        the status at their own pace, not a keepalive's: see test_daemon_motion's lease tests)."""
+        if cmd in ("gait", "jog"):
+            args.setdefault("detach", True)
         return self.request({"cmd": cmd, **args})
 
     def wait_for(

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.busutil import SimProcess, sync_period_s
-from tests.integration.daemon_util import needs_fast_loop, running_daemon
+from kneectl.daemon.layout import State
+from tests.busutil import REPO_ROOT, SimProcess, sync_period_s
+from tests.integration.daemon_util import DaemonProcess, needs_fast_loop, running_daemon
 
 STALL_PERIODS = 10
 
@@ -97,3 +102,130 @@ def test_jog_to_30_degrees_arrives_and_holds(firmware_sim: SimProcess, tmp_path:
         assert daemon.command("disable")["ok"]
         daemon.wait_state("READY")
     assert daemon.exit_code == 0
+
+
+# --- operator presence: a motion belongs to the client that asked for it (BRIEF §4) ---------
+
+LEASE_STOP_LIMIT_MS = 250.0  # issue 13: the motion stops within 250 ms of its client's end
+
+
+def _attached_gait(daemon: DaemonProcess, *extra: str) -> subprocess.Popen[str]:
+    """`kneectl gait` as an operator runs it, its output a pipe; returns once its gait is
+    past the approach (motion "gait")."""
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "kneectl",
+            "gait",
+            "--socket",
+            daemon.socket_path,
+            "--speed-kph",
+            "1",
+            "--cycles",
+            "5",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=REPO_ROOT,
+    )
+    daemon.wait_for(lambda s: s["motion"] == "gait", 20.0, "the gait past its approach")
+    return proc
+
+
+def _stop_latency_ms(daemon: DaemonProcess, before_s: float) -> float:
+    """From the loop time ``before_s`` (read just before the client was ended) to the first
+    telemetry row of the `stop` run-out (STOPPING), in ms: an upper bound of the reaction."""
+    daemon.wait_for(lambda s: s["state"] != "RUNNING", 2.0, "the motion to stop")
+    time.sleep(1.2)  # the telemetry flushes every 0.5 s
+    data = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
+    after = data[(data["t_s"] >= before_s) & (data["state"] == State.STOPPING)]
+    assert len(after), "no STOPPING row after the client ended"
+    return float(after["t_s"][0] - before_s) * 1000.0
+
+
+@needs_fast_loop
+@pytest.mark.parametrize("end", ["SIGKILL", "SIGSTOP"])
+def test_the_gaits_client_ended_stops_the_motion(
+    firmware_sim: SimProcess, tmp_path: Path, end: str
+) -> None:
+    """SIGKILL: the connection closes; SIGSTOP: it stays open and the keepalives stop (the
+    lease lapses after protocol.LEASE_S). Either way the `stop` run-out within 250 ms, and
+    a second client's motion is refused while the lease is held."""
+    with running_daemon(firmware_sim.spec, tmp_path) as daemon:
+        assert daemon.command("enable")["ok"]
+        daemon.wait_state("ENABLED")
+        proc = _attached_gait(daemon)
+        try:
+            busy = daemon.command("jog", target_deg=20.0)
+            assert not busy["ok"] and busy["error"] == "busy", busy
+            assert f"pid {proc.pid}" in busy["message"]
+            time.sleep(0.5)
+            assert daemon.status()["state"] == "RUNNING"  # the keepalives hold it
+            before_s = float(daemon.status()["loop_time_s"])
+            proc.send_signal(getattr(signal, end))
+            latency_ms = _stop_latency_ms(daemon, before_s)
+        finally:
+            proc.kill()
+            out = proc.communicate(timeout=10)[0]
+        print(f"client {end}: stop run-out began {latency_ms:.1f} ms after (upper bound)")
+        assert latency_ms <= LEASE_STOP_LIMIT_MS, latency_ms
+        assert "gait: 0/5 cycles" in out  # the progress, a line per change on a pipe
+        daemon.wait_for(
+            lambda s: bool(daemon.events("motion lease lapsed: stopping")), 2.0, "the log"
+        )
+        (lapsed,) = daemon.events("motion lease lapsed: stopping")
+        assert lapsed["pid"] == proc.pid and lapsed["stop_taken"], lapsed
+        daemon.wait_state("ENABLED", 5.0)  # the run-out ends in a hold, torque on
+
+
+@needs_fast_loop
+def test_a_detached_gait_goes_on_without_its_client(
+    firmware_sim: SimProcess, tmp_path: Path
+) -> None:
+    with running_daemon(firmware_sim.spec, tmp_path) as daemon:
+        assert daemon.command("enable")["ok"]
+        daemon.wait_state("ENABLED")
+        cli = [sys.executable, "-m", "kneectl", "gait", "--socket", daemon.socket_path]
+        done = subprocess.run(
+            [*cli, "--speed-kph", "1", "--cycles", "2", "--detach"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=REPO_ROOT,
+        )
+        assert done.returncode == 0 and "detached" in done.stdout, done
+        time.sleep(1.0)
+        assert daemon.status()["state"] == "RUNNING"  # its client is long gone
+        daemon.wait_for(
+            lambda s: bool(daemon.events("motion detached: no lease, it runs to its end")),
+            2.0,
+            "the log",
+        )
+        assert not daemon.events("motion lease lapsed: stopping")
+        daemon.wait_state("ENABLED", 2 * 2.8 + 15.0)
+        assert daemon.status()["gait_cycles_done"] == 2
+
+
+@needs_fast_loop
+def test_an_attached_gait_runs_to_its_end_and_says_so(
+    firmware_sim: SimProcess, tmp_path: Path
+) -> None:
+    with running_daemon(firmware_sim.spec, tmp_path) as daemon:
+        assert daemon.command("enable")["ok"]
+        daemon.wait_state("ENABLED")
+        cli = [sys.executable, "-m", "kneectl", "gait", "--socket", daemon.socket_path]
+        done = subprocess.run(
+            [*cli, "--speed-kph", "1", "--cycles", "2"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=REPO_ROOT,
+        )
+        assert done.returncode == 0, done
+        lines = done.stdout.splitlines()
+        assert "gait: 1/2 cycles" in done.stdout and "max |e| last cycle" in done.stdout
+        assert lines[-1] == "gait: 2/2 cycles, now ENABLED", lines
+        assert not daemon.events("motion lease lapsed: stopping")

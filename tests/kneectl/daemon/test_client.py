@@ -22,7 +22,7 @@ class FakeDaemon(Served):
         self.state = "BOOTING"
         super().__init__(path, mode=0o600)
 
-    def handle(self, line: bytes) -> bytes:
+    def handle(self, line: bytes, peer: object) -> bytes:
         return reply_ok({"status": {"state": self.state}})
 
 

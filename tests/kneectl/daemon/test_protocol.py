@@ -49,6 +49,16 @@ BAD_REQUESTS: dict[str, tuple[bytes, str, str]] = {
         "bad_type",
         "cycles must be a whole number",
     ),
+    "detach not a bool": (
+        b'{"cmd": "gait", "speed_kph": 1.0, "cycles": 2, "detach": 1}',
+        "bad_type",
+        "detach must be true or false",
+    ),
+    "keepalive with a field": (
+        b'{"cmd": "keepalive", "for_s": 1}',
+        "unknown_field",
+        "unknown field 'for_s'",
+    ),
     "NaN": (b'{"cmd": "jog", "target_deg": NaN}', "bad_json", "NaN is not a number JSON allows"),
     "Infinity": (b'{"cmd": "jog", "target_deg": Infinity}', "bad_json", "Infinity"),
     "target below the soft limits": (
@@ -132,6 +142,12 @@ def test_there_are_at_least_15_kinds_of_bad_input() -> None:
             {"speed_kph": 1.5, "cycles": 3},
         ),
         (b'{"cmd": "jog", "target_deg": 30}', "jog", {"target_deg": 30.0, "speed_dps": 30.0}),
+        (b'{"cmd": "keepalive"}', "keepalive", {}),
+        (
+            b'{"cmd": "gait", "speed_kph": 1, "cycles": 3, "detach": true}',
+            "gait",
+            {"speed_kph": 1.0, "cycles": 3, "detach": True},
+        ),
         (
             b'{"cmd": "jog", "target_deg": 0, "speed_dps": 90}',
             "jog",

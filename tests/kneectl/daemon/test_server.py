@@ -106,7 +106,7 @@ def test_a_client_that_never_reads_is_cut_off(served: Served) -> None:
 
 def test_a_live_server_keeps_its_socket(served: Served) -> None:
     with pytest.raises(SocketInUseError, match="another kneectl daemon"):
-        ControlServer(str(served.server.path), 0o660, "", lambda line: b"")
+        ControlServer(str(served.server.path), 0o660, "", lambda line, peer: b"")
 
 
 def test_a_stale_socket_file_is_replaced(public_dir: Path) -> None:
@@ -182,3 +182,125 @@ def test_peer_rules() -> None:
     assert not peer_allowed(NOBODY_UID, 1, "") or os.geteuid() == NOBODY_UID
     assert peer_allowed(NOBODY_UID, NOGROUP_GID, "nogroup")
     assert not peer_allowed(NOBODY_UID, 1, "no-such-group-here")
+
+
+# --- bounds (issue 13): clients, idle connections, half lines, input, descriptors -----------
+
+
+def _closed_by_server(sock: socket.socket, timeout_s: float = 3.0) -> list[dict[str, object]]:
+    """The replies the server sent before it closed ``sock`` (fails if it does not)."""
+    sock.settimeout(timeout_s)
+    data = b""
+    while True:
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        data += chunk
+    return [json.loads(line) for line in data.splitlines()]
+
+
+def test_clients_beyond_the_limit_are_turned_away(public_dir: Path) -> None:
+    s = Served(public_dir / "c.sock", max_clients=3)
+    try:
+        kept = [connect(s.server.path) for _ in range(3)]
+        for sock in kept:  # each one accepted and served
+            sock.sendall(b"hi\n")
+            assert json.loads(sock.makefile("rb").readline())["echo"] == "hi"
+        extra = connect(s.server.path)
+        (reply,) = _closed_by_server(extra)
+        assert reply["error"] == "busy" and "3 clients" in str(reply["message"])
+        assert s.server.clients_turned_away == 1
+        kept.pop().close()
+        for _ in range(100):  # its slot is free once the server has seen the hang-up
+            if len(s.server.clients) < 3:
+                break
+            threading.Event().wait(0.01)
+        again = connect(s.server.path)
+        again.sendall(b"in\n")
+        assert json.loads(again.makefile("rb").readline())["echo"] == "in"
+        for sock in [*kept, extra, again]:
+            sock.close()
+    finally:
+        s.close()
+
+
+def test_a_half_line_is_not_kept_forever(public_dir: Path) -> None:
+    s = Served(public_dir / "c.sock", partial_line_s=0.2)
+    try:
+        slow = connect(s.server.path)
+        slow.sendall(b'{"cmd": "ena')
+        other = connect(s.server.path)
+        (reply,) = _closed_by_server(slow)
+        assert reply["error"] == "timeout"
+        other.sendall(b"fine\n")  # the others are served as before
+        assert json.loads(other.makefile("rb").readline())["echo"] == "fine"
+        assert s.seen == [b"fine"] and len(s.closed) == 1
+        other.close()
+    finally:
+        s.close()
+
+
+def test_an_idle_connection_is_closed(public_dir: Path) -> None:
+    s = Served(public_dir / "c.sock", idle_s=0.3)
+    try:
+        idle = connect(s.server.path)
+        idle.sendall(b"one\n")
+        idle.settimeout(3.0)
+        assert json.loads(idle.recv(4096).splitlines()[0])["echo"] == "one"
+        assert [r["error"] for r in _closed_by_server(idle)] == ["idle"]
+        assert s.server.clients_dropped == 1
+    finally:
+        s.close()
+
+
+def test_input_is_read_no_further_ahead_than_the_bound(public_dir: Path) -> None:
+    from kneectl.daemon.server import MAX_INPUT_BYTES
+
+    s = Served(public_dir / "c.sock")
+    try:
+        sock = connect(s.server.path)
+        f = sock.makefile("rb")
+        reader = threading.Thread(target=lambda: [f.readline() for _ in range(100_000)])
+        reader.start()
+        sock.sendall(b"x\n" * 100_000)  # 200 kB of requests in one go, answers read meanwhile
+        reader.join(30)
+        assert len(s.seen) == 100_000
+        assert s.server.input_high_water <= MAX_INPUT_BYTES
+        sock.close()
+    finally:
+        s.close()
+
+
+def test_out_of_file_descriptors_backs_off_logs_once_and_recovers(public_dir: Path) -> None:
+    import resource
+
+    s = Served(public_dir / "c.sock")
+    waiting = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(3)]
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    highest = max(int(fd) for fd in os.listdir("/proc/self/fd"))
+    fillers: list[int] = []
+    try:
+        # no descriptor left for the server's accept (the clients' sockets exist already)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (highest + 1, hard))
+        with contextlib.suppress(OSError):  # and the free numbers below it taken
+            while True:
+                fillers.append(os.open(os.devnull, os.O_RDONLY))
+        for sock in waiting:
+            sock.settimeout(5)
+            sock.connect(str(s.server.path))  # into the listen backlog: no fd needed
+        threading.Event().wait(0.8)
+        pauses = s.server.accept_pauses
+        assert 1 <= pauses <= 8, pauses  # 0.05, 0.1, 0.2, 0.4 s ...: no spin
+        assert s.logged == ["control socket: out of file descriptors, accepting paused"]
+    finally:
+        for fd in fillers:
+            os.close(fd)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    try:
+        for sock in waiting:  # accepted once descriptors are back, within the back-off
+            sock.sendall(b"back\n")
+            assert json.loads(sock.makefile("rb").readline())["echo"] == "back"
+    finally:
+        for sock in waiting:
+            sock.close()
+        s.close()

@@ -61,7 +61,7 @@ def test_the_daemons_own_group_needs_no_chown(
 
     monkeypatch.setattr(os, "chown", refused)
     own = grp.getgrgid(os.getegid()).gr_name
-    server = ControlServer(str(tmp_path / "control.sock"), 0o660, own, lambda line: line)
+    server = ControlServer(str(tmp_path / "control.sock"), 0o660, own, lambda line, peer: line)
     try:
         assert (tmp_path / "control.sock").stat().st_gid == os.getegid()
     finally:

@@ -16,9 +16,9 @@ def test_every_fault_has_one_row_and_its_reason_is_its_name() -> None:
     assert all(not row.config_key or row.config_key.startswith("limits.") for row in FAULT_TABLE)
 
 
-def test_the_socket_takes_every_command_of_the_table_but_the_daemons_own_shutdown() -> None:
-    assert set(protocol.COMMANDS) == {"status", *SOCKET_COMMANDS}
-    assert "shutdown" not in SOCKET_COMMANDS
+def test_the_socket_takes_every_command_of_the_table_but_the_daemons_own() -> None:
+    assert set(protocol.COMMANDS) == {*protocol.QUERIES, *SOCKET_COMMANDS}
+    assert "shutdown" not in SOCKET_COMMANDS and "restore_fault" not in SOCKET_COMMANDS
     assert set(ALLOWED_IN) == {c for c in Command if c != Command.NONE}
 
 
