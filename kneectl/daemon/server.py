@@ -164,7 +164,16 @@ class ControlServer:
         # the socket is born with the daemon's own group: chown only to another one (under
         # systemd the unit's system-call filter refuses chown, and its Group= is this one)
         if group and grp.getgrnam(group).gr_gid != os.getegid():
-            os.chown(self.path, -1, grp.getgrnam(group).gr_gid)
+            try:
+                os.chown(self.path, -1, grp.getgrnam(group).gr_gid)
+            except PermissionError:
+                sock.close()
+                self.path.unlink()
+                raise PermissionError(
+                    f"cannot give the socket to group {group!r} (chown refused: not a member, "
+                    "or under systemd the unit's SystemCallFilter=~@privileged); make it the "
+                    "daemon's own group (the unit's Group=), or leave daemon.socket_group empty"
+                ) from None
         sock.listen(16)
         sock.setblocking(False)
         return sock
