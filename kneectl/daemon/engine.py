@@ -31,6 +31,7 @@ from kneectl.daemon.layout import (
     OUTPUT,
     PARAMS,
     RESULT_ACCEPTED,
+    RESULT_REFUSED_TARGET,
     RX,
     STATUS,
     STATUS_PARTS,
@@ -292,6 +293,8 @@ class ControlLoop:
             result = int(mb["result"])
         if result == RESULT_ACCEPTED:
             return CommandResult(True, result, "")
+        if result == RESULT_REFUSED_TARGET:
+            return CommandResult(False, result, "the cycle refused its arguments (its limits)")
         return CommandResult(False, result, "not allowed in this state")
 
     def stop_now(self) -> None:

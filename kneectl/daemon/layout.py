@@ -122,6 +122,7 @@ ALLOWED_MASKS = np.array([state_mask(ALLOWED_IN.get(c, ())) for c in Command], n
 
 RESULT_ACCEPTED = 1
 RESULT_REFUSED_STATE = 2  # not allowed in the state the cycle was in when it took it
+RESULT_REFUSED_TARGET = 3  # a jog or gait whose arguments the cycle's own limits refuse
 
 
 class Motion(IntEnum):

@@ -40,6 +40,7 @@ from kneectl.daemon.layout import (
     MOTION_NAMES,
     RESULT_ACCEPTED,
     RESULT_REFUSED_STATE,
+    RESULT_REFUSED_TARGET,
     SOCKET_COMMANDS,
     STATE_NAMES,
     TORQUE_STATES,
@@ -116,7 +117,7 @@ class Daemon:
         self.state_dir_path = state_dir or Path(cfg.daemon.state_dir)
         self.state: StateDir | None = None
         self._restored: dict[str, Any] | None = None  # the fault found at start-up
-        self._restoring = False  # its FAULT event is the cycle's echo: not written again
+        self._restoring = 0  # that fault's code until the cycle's echo of it (not written again)
         self._last_touch = 0.0
         self._lease: Lease | None = None
         self.log = get_logger(component="daemon")
@@ -241,12 +242,12 @@ class Daemon:
         self._restored = fault
         if self.loop.state() != State.READY:  # the cycle's own fault: the file stays too
             return
-        self._restoring = True
+        self._restoring = int(fault["fault_code"])
         result = self.loop.command(
             Command.RESTORE_FAULT, float(fault["fault_code"]), float(fault["value"])
         )
         if not result.accepted:
-            self._restoring = False
+            self._restoring = 0
             self.log.error("could not restore the last run's fault", reason=result.reason)
         self._pump_events()
 
@@ -392,8 +393,8 @@ class Daemon:
         """The fault latched, into the state directory; then the torque marker goes."""
         if self.state is None:
             return
-        if self._restoring:  # the cycle's echo of the restored fault: its file is there
-            self._restoring = False
+        if self._restoring and code == self._restoring:  # the restored one's echo: on disk
+            self._restoring = 0
             return
         now = time.time()
         record = {
@@ -511,7 +512,9 @@ class Daemon:
             self.state.clear_marker()
         if not result.accepted:
             now = self.status()["state"]
-            kind = "state" if result.result == RESULT_REFUSED_STATE else "busy"
+            kind = {RESULT_REFUSED_STATE: "state", RESULT_REFUSED_TARGET: "out_of_range"}.get(
+                result.result, "busy"
+            )
             return reply_error(kind, f"{request.cmd}: {result.reason} ({now})", request.id)
         who = {"pid": peer.pid, "uid": peer.uid} if peer is not None else {"pid": None}
         self.log.info("request", cmd=request.cmd, **args, **who)

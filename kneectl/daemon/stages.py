@@ -75,6 +75,7 @@ from kneectl.daemon.layout import (
     GOT_TPDO2,
     RESULT_ACCEPTED,
     RESULT_REFUSED_STATE,
+    RESULT_REFUSED_TARGET,
     TORQUE_STATE_MASK,
     Command,
     Controller,
@@ -304,6 +305,20 @@ def command_allowed(cmd: int, state: int) -> bool:  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
+def target_allowed(p: Record, cmd: int, arg0: float, arg1: float) -> bool:  # pragma: no cover
+    """The cycle's own check of a motion's arguments, whatever the socket let through: a jog
+    to inside the soft limits at a speed above 0 and at most the velocity limit; a gait of a
+    positive, finite cycle time and at least one cycle (NaN fails every comparison)."""
+    if cmd == Command.JOG:
+        return bool(
+            p.soft_min_rad <= arg0 <= p.soft_max_rad and 0.0 < arg1 <= p.velocity_max_rad_s
+        )
+    if cmd == Command.GAIT:
+        return bool(0.0 < arg0 < np.inf and 1.0 <= arg1 < np.inf)
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _move_to(  # pragma: no cover - jitted
     mo: Record, ctl: Controller, t_s: float, target_rad: float, speed_rad_s: float
 ) -> None:
@@ -338,7 +353,9 @@ def take_command(  # pragma: no cover - jitted
     arg0 = mb.arg0
     arg1 = mb.arg1
     result = RESULT_REFUSED_STATE
-    if command_allowed(cmd, c.state):
+    if command_allowed(cmd, c.state) and not target_allowed(p, cmd, arg0, arg1):
+        result = RESULT_REFUSED_TARGET
+    elif command_allowed(cmd, c.state):
         result = RESULT_ACCEPTED
         if cmd == Command.ENABLE:
             c.state = State.ENABLING

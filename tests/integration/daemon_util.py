@@ -124,8 +124,12 @@ class DaemonProcess:
     _client: Client | None = field(default=None, repr=False)
 
     def request(self, body: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
-        if self._client is None:
-            self._client = Client(self.socket_path, timeout_s)
+        if self._client is not None:
+            try:
+                return self._client.request(body)
+            except DaemonUnavailableError:  # closed for idling (server.IDLE_S): once more
+                self.close_client()
+        self._client = Client(self.socket_path, timeout_s)
         return self._client.request(body)
 
     def status(self) -> dict[str, Any]:

@@ -26,6 +26,7 @@ from kneectl.daemon.layout import (
     GOT_TPDO2,
     RESULT_ACCEPTED,
     RESULT_REFUSED_STATE,
+    RESULT_REFUSED_TARGET,
     STATE_NAMES,
     Command,
     Event,
@@ -327,6 +328,34 @@ def test_restore_fault_latches_the_last_runs_fault_and_reset_clears_it(cfg: Conf
     assert (fault["a"], fault["b"], fault["c"]) == (code, 12.5, 0)
     assert _command(rig, Command.ENABLE) == RESULT_REFUSED_STATE
     assert _command(rig, Command.RESET) == RESULT_ACCEPTED and rig.c["fault_code"] == 0
+
+
+@pytest.mark.parametrize(
+    ("cmd", "arg0_deg", "arg1"),
+    [
+        (Command.JOG, 61.0, math.radians(30)),  # beyond the soft limit (0…60°)
+        (Command.JOG, -1.0, math.radians(30)),
+        (Command.JOG, math.nan, math.radians(30)),
+        (Command.JOG, 30.0, 0.0),  # no speed
+        (Command.JOG, 30.0, math.radians(201)),  # faster than the velocity limit
+        (Command.JOG, 30.0, math.nan),
+        (Command.GAIT, math.nan, 3.0),  # cycle time (s, not deg here)
+        (Command.GAIT, -2.8, 3.0),
+        (Command.GAIT, 2.8, 0.0),  # no cycle
+        (Command.GAIT, 2.8, math.inf),
+    ],
+)
+def test_the_cycle_refuses_a_motion_outside_its_limits(
+    cfg: Config, cmd: Command, arg0_deg: float, arg1: float
+) -> None:
+    """Whatever reaches the mailbox (the socket checks first): refused, nothing moves."""
+    rig = Rig(cfg)
+    rig.c["state"] = State.ENABLED
+    arg0 = math.radians(arg0_deg) if cmd == Command.JOG else arg0_deg
+    before = rig.mo.copy()
+    assert _command(rig, cmd, arg0, arg1) == RESULT_REFUSED_TARGET
+    assert rig.c["state"] == State.ENABLED and rig.mo == before
+    assert _command(rig, Command.JOG, math.radians(60.0), math.radians(200)) == RESULT_ACCEPTED
 
 
 def _command(rig: Rig, cmd: Command, arg0: float = 0.0, arg1: float = 0.0, t_s: float = 1.0) -> int:
