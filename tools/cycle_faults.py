@@ -59,7 +59,9 @@ def main() -> int:
         work = Path(tmp)
         with (work / "daemon.log").open("w") as log:
             configure_logging(json_lines=True, stream=log)
-            daemon = Daemon(cfg, spec, str(work / "control.sock"), work / "telemetry")
+            daemon = Daemon(
+                cfg, spec, str(work / "control.sock"), work / "telemetry", work / "state"
+            )
             with firmware_sim(spec, "A", work / "firmware_sim.log"):
                 daemon.start()
                 assert daemon.loop is not None and daemon.loop._thread is not None
@@ -75,7 +77,8 @@ def main() -> int:
                 assert call({"cmd": "enable"})["ok"]
                 time.sleep(0.5)
                 cycles = int(args.seconds / 2.8) + 2
-                assert call({"cmd": "gait", "speed_kph": 1.0, "cycles": cycles})["ok"]
+                gait = {"cmd": "gait", "speed_kph": 1.0, "cycles": cycles, "detach": True}
+                assert call(gait)["ok"]
                 time.sleep(1.0)
                 start = faults(tid)
                 time.sleep(args.seconds)
