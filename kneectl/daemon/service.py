@@ -570,9 +570,8 @@ class Daemon:
             fault = _fault(cycle)
             restored = self._restored
             if restored is not None and restored["fault_code"] == fault["reason_code"]:
-                fault.update(
-                    text=restored["text"], value=restored["value"], time_utc=restored["time_utc"]
-                )
+                for key in ("text", "value", "code", "limit_value", "time_utc"):
+                    fault[key] = restored.get(key)
                 fault["restored"] = True
             fault.pop("reason_code")
         return {

@@ -206,27 +206,28 @@ EXOSKELETON_HEARTBEAT_LIMIT = {
 OVERRUNS_DO_NOT_END_THE_RUN = {"limits.overruns_in_row": 1000}
 
 
-@pytest.mark.daemon_edits(EXOSKELETON_PDO_LIMIT)
 def test_a_latched_fault_survives_sigterm_and_a_restart_until_reset(
     rig: Rig, firmware_sim: SimProcess, tmp_path: Path
 ) -> None:
-    """BRIEF §4: a fault survives a restart (written to the state directory)."""
+    """BRIEF §4: a fault survives a restart (written to the state directory), with its
+    reason, value and the drive's error code."""
     rig.enable()
-    rig.trip(DRIVE, DROP_TPDOS, SHIPPED.limits.pdo_missing_cycles, "drive_pdo_missing")
-    rig.watch.inject(DRIVE, DROP_TPDOS, 0)
+    rig.trip(DRIVE, OVER_CURRENT, 1, "drive_emcy")
+    rig.watch.inject(DRIVE, OVER_CURRENT, 0)
     before = rig.daemon.status()["fault"]
+    assert before["code"] == "0x2310"
     assert rig.daemon.stop(signal.SIGTERM) == 0
-    edits = EXOSKELETON_PDO_LIMIT
-    with running_daemon(firmware_sim.spec, tmp_path, edits=edits, comes_up_in="FAULT") as again:
+    with running_daemon(firmware_sim.spec, tmp_path, comes_up_in="FAULT") as again:
         fault = again.status()["fault"]
-        assert fault["reason"] == "drive_pdo_missing" and fault["restored"], fault
-        assert fault["text"] == before["text"] and fault["value"] == before["value"]
+        assert fault["reason"] == "drive_emcy" and fault["restored"], fault
+        for key in ("text", "value", "code"):
+            assert fault[key] == before[key], (key, fault, before)
         refused = again.command("enable")
         assert not refused["ok"] and refused["error"] == "state", refused
         again.wait_for(lambda s: abs(s["velocity_dps"]) < 2.0, 30.0, "the leg at rest")
         assert again.command("reset")["ok"]
         again.wait_state("READY")
-    with running_daemon(firmware_sim.spec, tmp_path, edits=edits) as third:  # the file is gone
+    with running_daemon(firmware_sim.spec, tmp_path) as third:  # the file is gone
         assert third.status()["fault"] is None
 
 
