@@ -265,13 +265,13 @@ class ControlServer:
 
     def _drop(self, client: _Client) -> None:
         fd = client.sock.fileno()
-        if fd in self.clients:
+        known = fd in self.clients
+        if known:
             del self.clients[fd]
             self.selector.unregister(client.sock)
-            client.sock.close()
-            if self.on_close is not None:
-                self.on_close(client.peer)
         client.sock.close()
+        if known and self.on_close is not None:
+            self.on_close(client.peer)
 
     def _read(self, client: _Client) -> None:
         room = MAX_INPUT_BYTES - len(client.inbuf)
@@ -353,6 +353,7 @@ class ControlServer:
         self.selector.modify(client.sock, events, client)
 
     def close(self) -> None:
+        self.on_close = None  # the daemon is stopping: its own shutdown ends any motion
         for client in list(self.clients.values()):
             self._drop(client)
         self.selector.close()
