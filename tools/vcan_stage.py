@@ -71,34 +71,56 @@ def gait_line(roots: list[ET.Element]) -> str:
 
 
 ROWS = (
-    ("firmware_sim, SYNC in, last of 3 TPDOs out", "**firmware_sim SYNC → last TPDO**"),
-    ("echo, 1 frame in, 1 out (baseline), before", "echo 1 → 1, before"),
-    ("echo, 1 frame in, 3 out (baseline), before", "echo 1 → 3, before"),
-    ("echo, 1 frame in, 1 out (baseline), after", "echo 1 → 1, after"),
-    ("echo, 1 frame in, 3 out (baseline), after", "echo 1 → 3, after"),
-    ("SDO expedited upload 0x1000 round trip, node 1 (firmware_sim)", "SDO upload round trip"),
+    ("compiled + wire", "**firmware_sim SYNC → last TPDO** (its default: compiled, wire model)"),
+    ("compiled", "firmware_sim, compiled, no wire time"),
+    ("python path", "firmware_sim before its compiled cycle (Python path)"),
+    ("echo", "compiled echo of 3 frames (the floor)"),
 )
 
 
-def _find(result: dict[str, Any], suffix: str) -> dict[str, Any] | None:
-    return next((r for r in result["runs"] if r["name"].endswith(suffix)), None)
+def _runs(result: dict[str, Any], name: str) -> list[dict[str, Any]]:
+    return [r for r in result["runs"] if r["name"] == name]
 
 
-def _cell(run: dict[str, Any] | None) -> str:
-    if run is None or not run.get("samples"):
-        return "–"
+def _figures(run: dict[str, Any]) -> str:
     return (
-        f"{run['median_us']:.0f} / {run['p99_us']:.0f} / {run['max_us']:.0f} "
-        f"({run['missing']} of {run['samples'] + run['missing']} missing)"
+        f"{run['median_us']} / {run['p99_us']} / {run['max_us']} "
+        f"({run['missing']} of {run['samples']} missing)"
     )
+
+
+def _cell(runs: list[dict[str, Any]]) -> str:
+    """One responder's figures, round by round (a missing answer makes a percentile None)."""
+    return "; ".join(_figures(r) for r in runs) if runs else "–"
 
 
 def timing(guest_path: Path, host_path: Path, loads: list[str]) -> int:
     guest, host = (json.loads(p.read_text()) for p in (guest_path, host_path))
-    print(f"| µs, median / p99 / max | vcan0 in UML ({guest['bus']}) | udp_multicast here |")
+    print(
+        f"| µs, median / p99 / max, per round | vcan0 in UML ({guest['machine']['bus']}) "
+        "| udp_multicast here |"
+    )
     print("|---|---|---|")
     for name, label in ROWS:
-        print(f"| {label} | {_cell(_find(guest, name))} | {_cell(_find(host, name))} |")
+        print(f"| {label} | {_cell(_runs(guest, name))} | {_cell(_runs(host, name))} |")
+    sdo = [
+        _cell([{**r["sdo"], "name": r["name"]} for r in _runs(res, "compiled + wire")])
+        for res in (guest, host)
+    ]
+    print(f"| SDO upload round trip, firmware_sim | {sdo[0]} | {sdo[1]} |")
+    for where, res in (("vcan0 in UML", guest), ("udp_multicast here", host)):
+        wire = res["verdict"]["wire_time_us"]
+        rows = []
+        for row in res["verdict"]["rounds"]:
+            v = row["compiled + wire"]
+            rows.append(
+                f"round {row['round']}: no figure (answers missing)"
+                if v is None
+                else f"round {row['round']}: p99 less the wire time {v['p99_minus_wire_us']} µs "
+                f"= {v['vs_echo']}× the echo's, {v['vs_python_path']}× the Python path's "
+                f"({'goal met' if v['goal_met'] else 'goal not met'}: ≤ 1.2× and ≤ 1/3)"
+            )
+        print(f"\n{where} (wire time {wire:.0f} µs): " + "; ".join(rows))
     print(
         f"\n{guest['cycles']} SYNC cycles at {guest['period_s'] * 1e3:g} ms after "
         f"{guest['warmup']} warm-up cycles, each. The host's /proc/loadavg before the UML run: "

@@ -148,47 +148,55 @@ def test_remap_walk_402_and_cst_motion_matches_model(
         torques = np.array([c.i16(DRIVE_TPDO1, 6) for c in complete])
         first = int(np.argmax(torques != 0))
         assert first > 0 and set(torques[first:]) == {permille}  # on from onset, constant
-        # each sample's time is its TPDO1's arrival here, not the SYNC's sending: the
-        # simulator integrates the leg to the time it handles a SYNC and answers at once, so
-        # the arrival is within the answer's latency of the leg's time; when the machine
-        # stalls the simulator, the SYNCs it missed are handled in a burst at one leg time,
-        # which the SYNCs' send times would spread over the stall (seen in CI at load 5: a
-        # fitted θ̈ 45 % low). TPDO k reports the torque since SYNC k-1.
-        arrival_s = np.array([c.frames[DRIVE_TPDO1].time_s for c in complete])
-        onset_s = arrival_s[first - 1]
-        t = arrival_s - onset_s
+        # The motion is judged in the phase plane, angle against velocity (0x6064 and 0x606C,
+        # both the leg's state at the SYNC the drive answered), not against time: a master
+        # here, a Python loop, cannot time-stamp the drive's SYNCs to better than its own
+        # scheduling, and the fitted θ̈ of a time fit came out 12-45 % low under load and in
+        # UML (bursts of late SYNCs handled at one leg time). TPDO k reports the torque since
+        # SYNC k-1; sample first-1 is the leg at the onset.
         counts = np.array([c.i32(DRIVE_TPDO1, 2) for c in complete])
+        rpm = np.array([c.i32(0x281, 0) for c in complete])
         per_rad = cfg.drive.encoder_counts_per_turn * cfg.drive.gear_ratio / (2 * math.pi)
         angle = counts / per_rad
+        moved = angle - angle[first - 1]  # rad since the onset
+        omega = rpm * (2 * math.pi / 60.0) / cfg.drive.gear_ratio  # joint rad/s
         joint_nm = permille * cfg.drive.joint_torque_per_permille_nm
+        assert abs(omega[first - 1]) < 0.01  # at rest at the onset
+        after = np.arange(len(complete)) >= first
 
-        # (1) the analytic start: θ̈(0) = (τ - F_c) / J of the link and the reflected rotor,
-        # over the first 50 ms, where gravity and viscous friction are still < 2 % of it
-        # (needs ≥ 10 samples there: at the default 1 ms period, not on a slow VM's)
-        if sync_period <= 0.005:
-            link = cfg.plant
-            inertia = (link.link_mass_kg * link.link_com_distance_m**2 + link.link_inertia_kgm2
-                       + cfg.drive.motor_rotor_inertia_kgm2 * cfg.drive.gear_ratio**2)
-            expected0 = (joint_nm - link.coulomb_friction_nm) / inertia
-            early = (t > 0.010) & (t < 0.060)
-            measured0 = 2 * np.polyfit(t[early], angle[early], 2)[0]
+        # (1) the analytic start: ω² = 2 θ̈(0) Δθ, θ̈(0) = (τ - F_c) / J of the link and the
+        # reflected rotor, while gravity and viscous friction are still < 2 % of it (the
+        # first 50 ms after 10: Δθ between ½ θ̈ (10 ms)² and ½ θ̈ (60 ms)²)
+        link = cfg.plant
+        inertia = (link.link_mass_kg * link.link_com_distance_m**2 + link.link_inertia_kgm2
+                   + cfg.drive.motor_rotor_inertia_kgm2 * cfg.drive.gear_ratio**2)
+        expected0 = (joint_nm - link.coulomb_friction_nm) / inertia
+        early = after & (moved > 0.5 * expected0 * 0.010**2) & (moved < 0.5 * expected0 * 0.060**2)
+        if sync_period <= 0.005:  # ≥ 10 samples in those 50 ms: not at a slow VM's period
+            assert early.sum() >= 10, early.sum()
+            measured0 = np.polyfit(moved[early], omega[early] ** 2 / 2, 1)[0]
             assert measured0 == pytest.approx(expected0, rel=0.05)
 
-        # (2) the model over 200 ms (or 10 periods): kneectl.plant from the state at onset
-        window = (t > 0.010) & (t < max(0.210, 10 * sync_period))
+        # (2) the model over 200 ms (or 10 periods): kneectl.plant from rest at the onset, its
+        # phase trajectory against the drive's, sample by sample (gravity, friction and the
+        # passive knee now count)
+        horizon = max(0.210, 10 * sync_period)
         pp = plant_vector(cfg, "none", drive_train=True)
         state = np.array([float(angle[first - 1]), 0.0])
         step_s = 1e-4
-        predicted = []
-        elapsed = 0.0
-        for ti in t[window]:
-            steps = round((ti - elapsed) / step_s)
-            advance(pp, state, joint_nm, step_s, steps)
-            elapsed += steps * step_s
-            predicted.append(state[0])
-        a_model = 2 * np.polyfit(t[window], np.array(predicted), 2)[0]
-        a_measured = 2 * np.polyfit(t[window], angle[window], 2)[0]
-        assert a_measured == pytest.approx(a_model, rel=0.05)
+        model_moved = [0.0]
+        model_omega = [0.0]
+        for _ in range(round(1.5 * horizon / step_s)):
+            advance(pp, state, joint_nm, step_s, 1)
+            model_moved.append(float(state[0] - angle[first - 1]))
+            model_omega.append(float(state[1]))
+        assert np.all(np.diff(model_moved) > 0)  # moving one way: ω a function of Δθ
+        reach = 0.5 * expected0 * 0.010**2
+        model_t = np.arange(len(model_moved)) * step_s
+        window = after & (moved > reach) & (moved < np.interp(horizon, model_t, model_moved))
+        predicted = np.interp(moved[window], model_moved, model_omega)
+        assert window.sum() >= 10
+        assert omega[window] == pytest.approx(predicted, rel=0.05)
 
         # the sensor saw the same motion (single-turn, 0x6001 units per turn)
         last = complete[-1]
