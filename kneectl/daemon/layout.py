@@ -322,6 +322,9 @@ OUTPUT_FIELDS = (  # stages.drive_state_machine, control, torque_output
     Field("permille", I8),  # what RPDO1 carries
     Field("torque_nm", F8, "torque_nm", _rounded(3)),  # = permille · nm_per_permille
     Field("desired_rad", F8, "desired_deg", _deg(4)),  # x1d with torque on, else the angle
+    # 0, or the first of u, z1, z2, f̂, ‖Ŵ‖ (1-5: stages.NON_FINITE_NAMES) not finite this
+    # cycle: the torque sent is then 0 and the fault non_finite is latched
+    Field("non_finite", I8),
 )
 
 TIMING_FIELDS = (  # the schedule (loop.run_loop)

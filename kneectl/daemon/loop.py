@@ -27,7 +27,6 @@ from kneectl.bus import cia402, layout
 from kneectl.bus.frames import DECODED, decode_frame, encode_frame, write_field
 from kneectl.bus.native import now_ns, recv_bytes, send_bytes, sleep_until_ns, wait_readable_ns
 from kneectl.bus.nmt import NmtState
-from kneectl.control.kernel import O_Z1
 from kneectl.daemon import stages
 from kneectl.daemon.layout import (
     GOT_ALL,
@@ -39,7 +38,6 @@ from kneectl.daemon.layout import (
     Shared,
     State,
 )
-from kneectl.daemon.safety import check_faults
 
 __all__ = ["run_loop"]
 
@@ -135,15 +133,7 @@ def run_loop(  # pragma: no cover - jitted
         now = now_ns(io.ts)
 
         # 4. the stages (kneectl/daemon/stages.py)
-        stages.measure(p, rx, m, c.state)
-        stages.take_command(p, mb, c, m, rx, mo, ctl, now, t_s, events)
-        check = check_faults(p, rx, m, c, ctl.out[O_Z1], now, records.checks)
-        if check >= 0:
-            stages.latch_fault(c, mo, rx, records.checks[check], check, t_s, events)
-        stages.drive_state_machine(p, m, c, mo, o, ctl)
-        stages.run_motion(p, c, mo, ctl, t_s, events)
-        stages.control(m, c, mo, o, ctl, t_s)
-        permille = stages.torque_output(p, o)
+        permille = stages.run_stages(p, mb, records, ctl, now, t_s, events)
 
         # 5. RPDO1: controlword + target torque
         if not _send_rpdo1(p, io, o.controlword, permille):

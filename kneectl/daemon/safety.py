@@ -39,6 +39,7 @@ __all__ = [
     "CHECKS",
     "FAULTS",
     "FAULT_TABLE",
+    "NON_FINITE_NAMES",
     "REASON_KEYS",
     "Check",
     "Fault",
@@ -70,6 +71,7 @@ class Fault(IntEnum):
     SENSOR_NMT_STATE = 15
     BUS_SEND_FAILED = 16
     DRIVE_LEFT_OPERATION = 17
+    NON_FINITE = 18
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,7 +136,10 @@ FAULT_TABLE = (
     FaultRow(Fault.SENSOR_NMT_STATE, "angle sensor left NMT operational", "heartbeat state"),
     FaultRow(Fault.BUS_SEND_FAILED, "sending on the bus failed", "frames"),
     FaultRow(Fault.DRIVE_LEFT_OPERATION, "drive left OPERATION ENABLED on its own", "statusword"),
+    FaultRow(Fault.NON_FINITE, "a controller value is not finite (torque sent: 0)", "quantity"),
 )
+# what a non_finite fault's value names (output.non_finite, stages.torque_output)
+NON_FINITE_NAMES = ("", "u", "z1", "z2", "f_hat", "w_norm")
 # code -> (reason, unit of the value, configured limit's name)
 FAULTS: dict[int, tuple[str, str, str]] = {
     row.fault: (row.text, row.unit, row.config_key) for row in FAULT_TABLE
@@ -150,10 +155,13 @@ def describe_fault(
     text = reason
     if code in (Fault.DRIVE_EMCY, Fault.SENSOR_EMCY, Fault.DRIVE_FAULT) and error_code:
         text = f"{reason}: {describe_error_code(error_code)}"
-    elif unit and unit not in ("error code", "statusword", "heartbeat state"):
+    elif unit and unit not in ("error code", "statusword", "heartbeat state", "quantity"):
         text = f"{reason} ({value:.6g} {unit})"
     elif unit == "statusword":
         text = f"{reason} (statusword 0x{int(value):04X})"
+    elif unit == "quantity":
+        name = NON_FINITE_NAMES[int(value)] if 0 < value < len(NON_FINITE_NAMES) else "?"
+        text = f"{reason}: {name}"
     elif unit == "heartbeat state":
         text = f"{reason} (state 0x{int(value):02X})"
     return {
@@ -192,6 +200,7 @@ class Check(IntEnum):
     NO_DRIVE_PDO_YET = 16
     NO_SENSOR_PDO_YET = 17
     STATE_TIMEOUT = 18
+    NON_FINITE = 19
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,6 +220,12 @@ I8, F8 = types.int64, types.float64
 
 # The priority order: when two rows trip in one cycle, the upper one is latched.
 CHECKS = (
+    CheckRow(
+        Check.NON_FINITE,
+        Fault.NON_FINITE,
+        CHECKED,
+        "u, z1, z2, f̂ or ‖Ŵ‖ not finite (stages.torque_output sent 0 instead)",
+    ),
     CheckRow(Check.DRIVE_EMCY, Fault.DRIVE_EMCY, CHECKED, "an EMCY from the drive, code not 0"),
     CheckRow(Check.SENSOR_EMCY, Fault.SENSOR_EMCY, CHECKED, "an EMCY from the sensor"),
     CheckRow(
@@ -265,7 +280,12 @@ CHECKS = (
         CHECKED,
         "sensor and encoder over the limit apart, disagreement_cycles in a row",
     ),
-    CheckRow(Check.TRACKING, Fault.TRACKING_ERROR, TORQUE_STATES, "|z1| above the limit"),
+    CheckRow(
+        Check.TRACKING,
+        Fault.TRACKING_ERROR,
+        TORQUE_STATES,
+        "|z1| of the last cycle above the limit",
+    ),
     CheckRow(
         Check.DRIVE_LEFT_OPERATION,
         Fault.DRIVE_LEFT_OPERATION,
@@ -321,14 +341,15 @@ def _put(  # pragma: no cover - jitted
 
 @njit(cache=True, nogil=True)
 def evaluate_checks(  # pragma: no cover - jitted
-    p: Record, rx: Record, m: Record, c: Record, z1_rad: float, now_ns: int, rows: np.ndarray
+    p: Record, rx: Record, m: Record, c: Record, o: Record, now_ns: int, rows: np.ndarray
 ) -> None:
     """Fill every check's row from this cycle's readings (whether or not it applies now).
 
-    ``p`` params, ``rx`` receive state, ``m`` measurement, ``c`` cycle (kneectl/daemon/
-    layout.py); ``z1_rad`` the controller's last tracking error; values and limits in the
-    unit of the fault's row in FAULT_TABLE."""
+    ``p`` params, ``rx`` receive state, ``m`` measurement, ``c`` cycle, ``o`` the output so
+    far (the last cycle's tracking error, or this cycle's non-finite value) (kneectl/daemon/
+    layout.py); values and limits in the unit of the fault's row in FAULT_TABLE."""
     nan = math.nan
+    _put(rows, Check.NON_FINITE, o.non_finite != 0, o.non_finite, nan, 0)
     _put(rows, Check.DRIVE_EMCY, rx.drive_emcy > 0, rx.drive_emcy, nan, rx.drive_emcy)
     _put(rows, Check.SENSOR_EMCY, rx.sensor_emcy > 0, rx.sensor_emcy, nan, rx.sensor_emcy)
     fault_bit = (m.got & GOT_TPDO1) != 0 and (m.statusword & cia402.SW_FAULT_BIT) != 0
@@ -364,7 +385,7 @@ def evaluate_checks(  # pragma: no cover - jitted
     over = apart > p.disagreement_rad
     most = math.degrees(p.disagreement_rad)
     _put(rows, Check.DISAGREEMENT, sensor and over, math.degrees(apart), most, 0)
-    error = abs(z1_rad)
+    error = abs(o.z1_rad)
     most = math.degrees(p.tracking_error_rad)
     _put(rows, Check.TRACKING, error > p.tracking_error_rad, math.degrees(error), most, 0)
     left = (
@@ -395,10 +416,10 @@ def first_tripped(rows: np.ndarray, state: int) -> int:  # pragma: no cover - ji
 
 @njit(cache=True, nogil=True)
 def check_faults(  # pragma: no cover - jitted
-    p: Record, rx: Record, m: Record, c: Record, z1_rad: float, now_ns: int, rows: np.ndarray
+    p: Record, rx: Record, m: Record, c: Record, o: Record, now_ns: int, rows: np.ndarray
 ) -> int:
     """The check to latch this cycle (a Check: its row in ``rows``), or -1: none."""
     if not (ANY_CHECK_STATES >> c.state) & 1:
         return -1
-    evaluate_checks(p, rx, m, c, z1_rad, now_ns, rows)
+    evaluate_checks(p, rx, m, c, o, now_ns, rows)
     return first_tripped(rows, c.state)

@@ -1,6 +1,7 @@
 """The stages of the 1 kHz cycle: jitted functions of the cycle's named records.
 
-kneectl/daemon/loop.py calls them in this order, between its schedule and its I/O:
+kneectl/daemon/loop.py calls :func:`take_frame`, then :func:`run_stages` (2-8), then
+:func:`count_cycle` and :func:`publish`, between its schedule and its I/O:
 
 1. :func:`take_frame` for each frame received (PDO values, heartbeats, EMCY into ``rx``);
 2. :func:`measure`: this SYNC's readings (angles, velocity, the drive's state, what is
@@ -11,7 +12,8 @@ kneectl/daemon/loop.py calls them in this order, between its schedule and its I/
    state, and the daemon's state transitions that follow the drive;
 6. :func:`run_motion`: the ends of jogs, gaits and stops;
 7. :func:`control`: one controller step (kneectl/control/kernel.py) when torque is on;
-8. :func:`torque_output`: u → the per mille that RPDO1 carries;
+8. :func:`torque_output`: u → the per mille that RPDO1 carries (0, and FAULT, if anything
+   it comes from is not finite);
 9. :func:`count_cycle` and :func:`publish`: the state event, telemetry and status.
 
 Records (kneectl/daemon/layout.py): ``p`` params, ``rx``, ``m`` measurement, ``c`` cycle,
@@ -78,6 +80,7 @@ from kneectl.daemon.layout import (
     TORQUE_STATE_MASK,
     Command,
     Controller,
+    CycleRecords,
     Event,
     Motion,
     Record,
@@ -87,7 +90,7 @@ from kneectl.daemon.layout import (
     compiler_barrier,
     state_mask,
 )
-from kneectl.daemon.safety import CHECK_FAULTS
+from kneectl.daemon.safety import CHECK_FAULTS, check_faults
 
 __all__ = [
     "control",
@@ -98,6 +101,7 @@ __all__ = [
     "publish",
     "push_event",
     "run_motion",
+    "run_stages",
     "take_command",
     "take_frame",
     "torque_output",
@@ -624,16 +628,78 @@ def control(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
-def torque_output(p: Record, o: Record) -> int:  # pragma: no cover - jitted
-    """u → the per mille RPDO1 carries, never above the limits."""
-    permille = round(o.u_nm / p.nm_per_permille)
-    if permille > p.max_permille:
-        permille = p.max_permille
-    elif permille < -p.max_permille:
-        permille = -p.max_permille
+def first_non_finite(o: Record, out: np.ndarray) -> int:  # pragma: no cover - jitted
+    """0, or which of u, z1, z2, f̂, ‖Ŵ‖ is not finite (safety.NON_FINITE_NAMES); the
+    controller's own values count while torque is on (off, u is 0 and they are not used)."""
+    if not math.isfinite(o.u_nm):
+        return 1
+    if o.torque_on:
+        if not math.isfinite(o.z1_rad):
+            return 2
+        if not math.isfinite(out[O_Z2]):
+            return 3
+        if not math.isfinite(out[O_F_HAT]):
+            return 4
+        if not math.isfinite(out[O_W_NORM]):
+            return 5
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def torque_output(p: Record, o: Record, out: np.ndarray) -> int:  # pragma: no cover - jitted
+    """u → the per mille RPDO1 carries, never above the limits; 0 if anything the torque
+    comes from is not finite (``o.non_finite`` says which; BRIEF §4).
+
+    The limit is applied to the float before it becomes an integer: numba's round(nan) is
+    −2⁶³ and round(inf) overflows, so an integer clamp after it would send −max (about
+    −60 N·m) for a NaN."""
+    bad = first_non_finite(o, out)
+    o.non_finite = bad
+    permille = 0
+    if bad == 0:
+        top = float(p.max_permille)
+        x = o.u_nm / p.nm_per_permille
+        x = top if x > top else (-top if x < -top else x)
+        permille = round(x)
     o.permille = permille
     o.torque_nm = permille * p.nm_per_permille
-    return int(permille)
+    return permille
+
+
+# --- the stages in order -----------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def run_stages(  # pragma: no cover - jitted
+    p: Record,
+    mb: Record,
+    records: CycleRecords,
+    ctl: Controller,
+    now_ns: int,
+    t_s: float,
+    events: Ring,
+) -> int:
+    """Stages 2-8 of a cycle, on the frames ``take_frame`` left in ``records.rx``: the per
+    mille for RPDO1 (its controlword is ``records.output``'s)."""
+    rx = records.rx[0]
+    m = records.measurement[0]
+    c = records.cycle[0]
+    mo = records.motion[0]
+    o = records.output[0]
+    measure(p, rx, m, c.state)
+    take_command(p, mb, c, m, rx, mo, ctl, now_ns, t_s, events)
+    check = check_faults(p, rx, m, c, o, now_ns, records.checks)
+    if check >= 0:
+        latch_fault(c, mo, rx, records.checks[check], check, t_s, events)
+    drive_state_machine(p, m, c, mo, o, ctl)
+    run_motion(p, c, mo, ctl, t_s, events)
+    control(m, c, mo, o, ctl, t_s)
+    permille = torque_output(p, o, ctl.out)
+    if o.non_finite != 0:  # finite or fault: 0 goes out with this RPDO1, FAULT from now
+        check = check_faults(p, rx, m, c, o, now_ns, records.checks)
+        if check >= 0:
+            latch_fault(c, mo, rx, records.checks[check], check, t_s, events)
+    return permille
 
 
 # --- 9. bookkeeping ---------------------------------------------------------------------------

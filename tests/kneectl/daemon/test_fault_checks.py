@@ -88,6 +88,7 @@ def _heartbeat(rig: Rig, node: str) -> None:
 
 # a reading that trips each check (and writes no field another one writes differently)
 TRIP: dict[Check, Callable[[Rig], None]] = {
+    Check.NON_FINITE: lambda r: r.o.__setitem__("non_finite", 3),  # z2
     Check.DRIVE_EMCY: lambda r: r.rx.__setitem__("drive_emcy", 0x2310),
     Check.SENSOR_EMCY: lambda r: r.rx.__setitem__("sensor_emcy", 0x7300),
     Check.DRIVE_FAULT_BIT: lambda r: r.m.__setitem__("statusword", 0x0218),
@@ -126,6 +127,7 @@ def expected(rig: Rig, check: Check) -> tuple[float, float, int]:
         n: p["heartbeat_lost_periods"] * p[f"{n}_heartbeat_ns"] * 1e-6 for n in ("drive", "sensor")
     }
     return {
+        Check.NON_FINITE: (3, nan, 0),
         Check.DRIVE_EMCY: (0x2310, nan, 0x2310),
         Check.SENSOR_EMCY: (0x7300, nan, 0x7300),
         Check.DRIVE_FAULT_BIT: (0x0218, nan, int(rx["last_emcy"])),
@@ -161,7 +163,8 @@ def z1_of(checks: set[Check]) -> float:
 
 
 def run_checks(rig: Rig, z1_rad: float = 0.0) -> int:
-    return int(check_faults(rig.p, rig.rx, rig.m, rig.c, z1_rad, NOW, rig.records.checks))
+    rig.o["z1_rad"] = z1_rad  # the last cycle's tracking error
+    return int(check_faults(rig.p, rig.rx, rig.m, rig.c, rig.o, NOW, rig.records.checks))
 
 
 def tripped_rows(rig: Rig) -> set[Check]:
@@ -281,6 +284,7 @@ def reference(rig: Rig, z1_rad: float) -> dict[Check, bool]:
     sensor = bool(m["seen"] & GOT_SENSOR)
     hb = lim.heartbeat_lost_periods * 1_000_000
     return {
+        Check.NON_FINITE: rig.o["non_finite"] != 0,
         Check.DRIVE_EMCY: rx["drive_emcy"] > 0,
         Check.SENSOR_EMCY: rx["sensor_emcy"] > 0,
         Check.DRIVE_FAULT_BIT: bool(m["got"] & GOT_TPDO1) and bool(m["statusword"] & 0x0008),
@@ -340,6 +344,7 @@ def readings(draw: Any, cfg: Config) -> dict[str, Any]:
         "angle_deg": draw(_near(lim.angle_max_deg, 20) | _near(lim.angle_min_deg, 20)),
         "velocity_dps": draw(_near(lim.velocity_max_dps, 50) | _near(-lim.velocity_max_dps, 50)),
         "apart_deg": draw(st.just(0.0) | _near(lim.encoder_disagreement_deg, 2)),
+        "non_finite": draw(st.sampled_from([0, 0, 0, 1, 2, 3, 4, 5])),
         "z1_deg": draw(_near(lim.tracking_error_deg, 5) | _near(-lim.tracking_error_deg, 5)),
     }
 
@@ -359,6 +364,7 @@ def _apply(rig: Rig, r: dict[str, Any]) -> None:
     m["angle_rad"] = math.radians(r["angle_deg"])
     m["velocity_rad_s"] = math.radians(r["velocity_dps"])
     m["confirmed_disagreement_rad"] = math.radians(r["apart_deg"])
+    rig.o["non_finite"] = r["non_finite"]
 
 
 CFG = load_config()
@@ -371,7 +377,8 @@ def test_random_readings_trip_the_rules_and_latch_the_first_that_applies(r: dict
     _apply(rig, r)
     z1_rad = math.radians(r["z1_deg"])
     rules = reference(rig, z1_rad)
-    evaluate_checks(rig.p, rig.rx, rig.m, rig.c, z1_rad, NOW, rig.records.checks)
+    rig.o["z1_rad"] = z1_rad
+    evaluate_checks(rig.p, rig.rx, rig.m, rig.c, rig.o, NOW, rig.records.checks)
     assert {c for c in Check if rig.records.checks[c]["tripped"]} == {
         c for c, t in rules.items() if t
     }
@@ -423,3 +430,5 @@ def test_fault_descriptions_name_reason_value_and_meaning() -> None:
     d = describe_fault(Fault.ANGLE_LIMIT, 70.2, 0, 65.0)
     assert (d["limit"], d["limit_value"]) == ("limits.angle_min/max_deg", 65.0)
     assert describe_fault(Fault.DRIVE_NMT_STATE, 0x7F, 0)["limit_value"] is None
+    d = describe_fault(Fault.NON_FINITE, 4, 0)
+    assert d["reason"] == "non_finite" and str(d["text"]).endswith(": f_hat")

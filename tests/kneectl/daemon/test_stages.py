@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from kneectl.bus import cia402
 from kneectl.bus.frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE
 from kneectl.config import Config, load_config
-from kneectl.control.kernel import O_DX1D, O_U, O_X1D, O_Z1
+from kneectl.control.kernel import O_DX1D, O_U, O_X1D, O_Z1, S_INITIALISED, S_U_PREV, S_X2D
 from kneectl.control.trajectory import GAIT, HOLD, QUINTIC
 from kneectl.daemon import stages
 from kneectl.daemon.layout import (
@@ -33,6 +33,7 @@ from kneectl.daemon.layout import (
     State,
     status_reply,
 )
+from kneectl.daemon.safety import Fault
 from tests.kneectl.daemon.cycle_rig import Rig, frame
 
 OPERATION_ENABLED_SW = 0x0237
@@ -556,7 +557,7 @@ def test_control_records_saturation_and_the_gaits_tracking(rig: Rig) -> None:
 
 @pytest.mark.parametrize(
     ("u_nm", "expected"),
-    [(0.0, 0), (0.25, 0), (-0.74, -1), (1e9, None), (-1e9, None)],
+    [(0.0, 0), (0.25, 0), (-0.74, -1), (1e9, None), (-1e9, None), (1e300, None)],
 )
 def test_torque_output_rounds_to_per_mille_and_never_exceeds_the_limit(
     rig: Rig, u_nm: float, expected: int | None
@@ -564,11 +565,83 @@ def test_torque_output_rounds_to_per_mille_and_never_exceeds_the_limit(
     p = rig.p
     per_pm = p["nm_per_permille"]
     rig.o["u_nm"] = u_nm * per_pm if abs(u_nm) < 1e6 else u_nm
-    permille = stages.torque_output(p, rig.o)
+    permille = stages.torque_output(p, rig.o, rig.ctl.out)
     top = int(p["max_permille"])
     assert permille == (expected if expected is not None else top * np.sign(u_nm))
     assert abs(permille) <= top and abs(rig.o["torque_nm"]) <= rig.cfg.limits.torque_max_nm
     assert rig.o["permille"] == permille and rig.o["torque_nm"] == permille * per_pm
+    assert rig.o["non_finite"] == 0
+
+
+@pytest.mark.parametrize("u_nm", [math.nan, math.inf, -math.inf])
+def test_a_torque_that_is_not_finite_is_sent_as_0(rig: Rig, u_nm: float) -> None:
+    """numba's round(nan) is -2**63: clamped after the rounding it was -max (about -60 N·m)."""
+    rig.o["u_nm"] = u_nm
+    assert stages.torque_output(rig.p, rig.o, rig.ctl.out) == 0
+    assert (rig.o["permille"], rig.o["torque_nm"], rig.o["non_finite"]) == (0, 0.0, 1)
+
+
+def _nan_in(rig: Rig, where: str, value: float) -> None:
+    if where == "angle":
+        rig.m["angle_rad"] = value
+    elif where == "velocity":
+        rig.m["velocity_rad_s"] = value
+    elif where == "time":
+        rig.ctl.traj[:] = value  # the desired trajectory
+    elif where == "filter_state":
+        rig.ctl.filter_state[S_X2D] = value
+        rig.ctl.filter_state[S_INITIALISED] = 1.0
+    elif where == "weights":
+        rig.ctl.w[:] = value
+    elif where == "torque_before":  # the slew limit's reference
+        rig.ctl.filter_state[S_U_PREV] = value
+
+
+NON_FINITE_INPUTS = ["angle", "velocity", "time", "filter_state", "weights", "torque_before"]
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("where", NON_FINITE_INPUTS)
+def test_a_value_not_finite_anywhere_in_the_controller_sends_0(
+    rig: Rig, where: str, value: float
+) -> None:
+    rig.m["angle_rad"] = 0.3
+    _nan_in(rig, where, value)
+    _control(rig, State.ENABLED, GOT_ALL)
+    permille = stages.torque_output(rig.p, rig.o, rig.ctl.out)
+    assert permille == 0 and rig.o["torque_nm"] == 0.0
+    assert rig.o["non_finite"] != 0, (where, rig.o["u_nm"], rig.ctl.out)
+
+
+def _fresh_readings(rig: Rig, now_ns: int, counts: int = 0) -> None:
+    """This SYNC's three PDOs and live heartbeats, of a drive in OPERATION ENABLED."""
+    rx = rig.rx
+    _readings(rig, GOT_ALL, counts, 0)
+    rx["drive_heartbeat_ns"] = rx["sensor_heartbeat_ns"] = now_ns
+    rx["drive_nmt"] = rx["sensor_nmt"] = 0x05
+
+
+def test_a_nan_in_the_controllers_state_sends_0_and_faults_in_the_same_cycle(rig: Rig) -> None:
+    """The cycle's stages in their order (stages.run_stages, what loop.run_loop calls)."""
+    now = 10**9
+    rig.c["state"] = State.ENABLED
+    rig.c["state_cycles"] = 10
+    _fresh_readings(rig, now)
+    permille = stages.run_stages(rig.p, rig.mb, rig.records, rig.ctl, now, 0.01, rig.events)
+    assert rig.c["state"] == State.ENABLED and rig.o["non_finite"] == 0  # healthy first
+    rig.ctl.w[:] = math.nan  # the learned weights
+    _fresh_readings(rig, now)
+    permille = stages.run_stages(rig.p, rig.mb, rig.records, rig.ctl, now, 0.011, rig.events)
+    assert permille == 0 and rig.o["permille"] == 0
+    assert rig.c["state"] == State.FAULT and rig.c["fault_code"] == Fault.NON_FINITE
+    assert rig.c["fault_value"] == 4  # f̂ (the weights' sum) the first not finite
+    (event,) = rig.event_rows(Event.FAULT)
+    assert event["a"] == Fault.NON_FINITE
+    # the next cycle: quick stop, torque off, and 0 still
+    _fresh_readings(rig, now)
+    permille = stages.run_stages(rig.p, rig.mb, rig.records, rig.ctl, now, 0.012, rig.events)
+    assert permille == 0 and not rig.o["torque_on"]
+    assert rig.o["controlword"] == cia402.CW_QUICK_STOP
 
 
 # --- bookkeeping, telemetry, status -------------------------------------------------------------
