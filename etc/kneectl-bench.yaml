@@ -18,6 +18,11 @@ limits:
   pdo_missing_cycles: 25        # ride through a machine stall of 25 ms instead of 3
   overruns_in_row: 150          # 150 ms of stall < the drive's consumer time below
   heartbeat_lost_periods: 10    # 100 ms without a heartbeat instead of 30 ms
+  held_cycles_max: 25           # the torque held through the same 25 ms stall
+  window_cycles: 62             # the longest window (62 ms); in it, one such stall and
+  pdo_missing_in_window_max: 30 # a little more rides through, two do not
+  held_in_window_max: 30        # (the held torque: the same)
+  encoder_disagreement_in_window_max: 10  # an old TPDO after a stall disagrees for a cycle
 
 daemon:
   drive_heartbeat_consumer_ms: 200  # the drive rides through what the daemon does (≤ 200 ms, BRIEF §4)

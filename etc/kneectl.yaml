@@ -63,6 +63,11 @@ limits:                         # BRIEF §4
   heartbeat_lost_periods: 3
   tracking_error_deg: 10.0
   overruns_in_row: 5
+  held_cycles_max: 3            # torque held (no fresh angle/velocity, or a disagreeing pair)
+  window_cycles: 50             # N of M: a 50 ms window (docs/daemon.md says why) in which
+  pdo_missing_in_window_max: 10 # more than 10 cycles without a drive (or sensor) PDO,
+  encoder_disagreement_in_window_max: 5  # more than 5 disagreeing pairs,
+  held_in_window_max: 10        # or more than 10 held torque cycles fault
 
 loop:
   period_s: 0.001

@@ -236,8 +236,25 @@ class LimitsConfig:
     heartbeat_lost_periods: int = required(ge(1))
     tracking_error_deg: float = required(gt(0))
     overruns_in_row: int = required(ge(1))
+    held_cycles_max: int = required(ge(0))  # torque cycles held in a row (no fresh reading)
+    # N of M (BRIEF §4): more than N of the last window_cycles fault; M ≤ 62 is one int64
+    # of history per rule in the cycle (kneectl/daemon/stages.py: slide)
+    window_cycles: int = required(between(2, 62))
+    pdo_missing_in_window_max: int = required(ge(0))
+    encoder_disagreement_in_window_max: int = required(ge(0))
+    held_in_window_max: int = required(ge(0))
 
     def _check(self, path: str) -> None:
+        for key in (
+            "pdo_missing_in_window_max",
+            "encoder_disagreement_in_window_max",
+            "held_in_window_max",
+        ):
+            if getattr(self, key) >= self.window_cycles:
+                raise ConfigError(
+                    f"{path}.{key}",
+                    f"must be less than window_cycles ({self.window_cycles}), or it never trips",
+                )
         if not self.angle_max_deg > self.angle_min_deg:
             raise ConfigError(f"{path}.angle_max_deg", "must be greater than angle_min_deg")
         if not self.soft_angle_max_deg > self.soft_angle_min_deg:

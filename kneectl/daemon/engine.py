@@ -99,6 +99,11 @@ def loop_parameters(cfg: Config, wire: int, fd: int, addr_len: int) -> np.ndarra
     p["sensor_offset_rad"] = math.radians(cfg.sensor.mounting_offset_deg)
     p["disagreement_rad"] = math.radians(lim.encoder_disagreement_deg)
     p["disagreement_cycles"] = lim.encoder_disagreement_cycles
+    p["window_cycles"] = lim.window_cycles
+    p["pdo_missing_in_window_max"] = lim.pdo_missing_in_window_max
+    p["disagreement_in_window_max"] = lim.encoder_disagreement_in_window_max
+    p["held_cycles_max"] = lim.held_cycles_max
+    p["held_in_window_max"] = lim.held_in_window_max
     p["tracking_error_rad"] = math.radians(lim.tracking_error_deg)
     p["overruns_in_row"] = lim.overruns_in_row
     p["state_timeout_cycles"] = max(1, round(dm.state_timeout_s / period_s))

@@ -220,6 +220,12 @@ PARAMS_FIELDS = (
     Field("sensor_offset_rad", F8),  # mounting offset: reading = joint angle + offset
     Field("disagreement_rad", F8),
     Field("disagreement_cycles", I8),  # readings over disagreement_rad in a row that fault
+    # N of M: more than *_in_window_max of the last window_cycles cycles fault (stages.measure)
+    Field("window_cycles", I8),  # M ≤ 62: one int64 of history per rule
+    Field("pdo_missing_in_window_max", I8),
+    Field("disagreement_in_window_max", I8),
+    Field("held_cycles_max", I8),  # torque cycles held in a row allowed
+    Field("held_in_window_max", I8),
     Field("tracking_error_rad", F8),
     Field("overruns_in_row", I8),
     Field("state_timeout_cycles", I8),  # the drive must follow a 402 command within these
@@ -276,6 +282,19 @@ MEASUREMENT_FIELDS = (  # written by stages.measure (and the reset command)
     Field("confirmed_disagreement_rad", F8),  # after disagreement_cycles in a row, else 0
     Field("missing_drive", I8),  # cycles in a row without the drive's TPDOs
     Field("missing_sensor", I8),
+    # the N-of-M windows: bit i of *_history is the cycle i cycles ago; *_in_window its count
+    Field("drive_missing_history", I8),
+    Field("drive_missing_in_window", I8),
+    Field("sensor_missing_history", I8),
+    Field("sensor_missing_in_window", I8),
+    Field("disagreement_history", I8),  # a pair of this SYNC over the limit
+    Field("disagreement_in_window", I8),
+    # a torque cycle without this SYNC's angle and velocity, or whose pair disagrees: the
+    # torque is held (stages.control); counted in torque states only
+    Field("stale", B1),
+    Field("held_run", I8),
+    Field("held_history", I8),
+    Field("held_in_window", I8),
     Field("encoder_referenced", B1),  # the encoder's offset is set from the sensor
     Field("encoder_offset_rad", F8),
     Field("seen_operational", I8),  # bit 0 drive, bit 1 sensor: heartbeat said OPERATIONAL

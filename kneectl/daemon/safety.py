@@ -72,6 +72,7 @@ class Fault(IntEnum):
     BUS_SEND_FAILED = 16
     DRIVE_LEFT_OPERATION = 17
     NON_FINITE = 18
+    TORQUE_HELD = 19
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,9 +101,23 @@ FAULT_TABLE = (
         "deg",
         "limits.encoder_disagreement_deg",
     ),
-    FaultRow(Fault.DRIVE_PDO_MISSING, "drive PDO missing", "cycles", "limits.pdo_missing_cycles"),
     FaultRow(
-        Fault.SENSOR_PDO_MISSING, "angle sensor PDO missing", "cycles", "limits.pdo_missing_cycles"
+        Fault.TORQUE_HELD,
+        "torque held without fresh readings too often",
+        "cycles",
+        "limits.held_cycles_max (in a row) / held_in_window_max",
+    ),
+    FaultRow(
+        Fault.DRIVE_PDO_MISSING,
+        "drive PDO missing",
+        "cycles",
+        "limits.pdo_missing_cycles (in a row) / pdo_missing_in_window_max",
+    ),
+    FaultRow(
+        Fault.SENSOR_PDO_MISSING,
+        "angle sensor PDO missing",
+        "cycles",
+        "limits.pdo_missing_cycles (in a row) / pdo_missing_in_window_max",
     ),
     FaultRow(Fault.DRIVE_FAULT, "drive reports a fault (statusword)", "statusword"),
     FaultRow(Fault.DRIVE_EMCY, "drive emergency message", "error code"),
@@ -201,6 +216,7 @@ class Check(IntEnum):
     NO_SENSOR_PDO_YET = 17
     STATE_TIMEOUT = 18
     NON_FINITE = 19
+    HELD = 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -238,13 +254,15 @@ CHECKS = (
         Check.DRIVE_PDO_MISSING,
         Fault.DRIVE_PDO_MISSING,
         CHECKED,
-        "drive TPDO1 or TPDO2 missing pdo_missing_cycles in a row",
+        "drive TPDO1 or TPDO2 missing pdo_missing_cycles in a row, or in more than "
+        "pdo_missing_in_window_max of the last window_cycles",
     ),
     CheckRow(
         Check.SENSOR_PDO_MISSING,
         Fault.SENSOR_PDO_MISSING,
         CHECKED,
-        "sensor TPDO1 missing pdo_missing_cycles in a row",
+        "sensor TPDO1 missing pdo_missing_cycles in a row, or in more than "
+        "pdo_missing_in_window_max of the last window_cycles",
     ),
     CheckRow(
         Check.DRIVE_HEARTBEAT,
@@ -272,13 +290,26 @@ CHECKS = (
     ),
     CheckRow(Check.OVERRUNS, Fault.LOOP_OVERRUNS, CHECKED, "overruns_in_row overruns in a row"),
     CheckRow(Check.SEND_FAILED, Fault.BUS_SEND_FAILED, CHECKED, "pdo_missing_cycles sends failed"),
-    CheckRow(Check.ANGLE, Fault.ANGLE_LIMIT, CHECKED, "the sensor's angle outside the limits"),
+    CheckRow(
+        Check.ANGLE,
+        Fault.ANGLE_LIMIT,
+        CHECKED,
+        "the sensor's angle, or the motor encoder's once referenced, outside the limits",
+    ),
     CheckRow(Check.VELOCITY, Fault.VELOCITY_LIMIT, CHECKED, "|velocity| above the limit"),
     CheckRow(
         Check.DISAGREEMENT,
         Fault.ENCODER_DISAGREEMENT,
         CHECKED,
-        "sensor and encoder over the limit apart, disagreement_cycles in a row",
+        "sensor and encoder over the limit apart, disagreement_cycles in a row or more than "
+        "disagreement_in_window_max of the last window_cycles (a gap does not end a run)",
+    ),
+    CheckRow(
+        Check.HELD,
+        Fault.TORQUE_HELD,
+        TORQUE_STATES,
+        "this cycle's torque held: more than held_cycles_max in a row, or more than "
+        "held_in_window_max of the last window_cycles",
     ),
     CheckRow(
         Check.TRACKING,
@@ -340,6 +371,24 @@ def _put(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
+def _streak_or_window(  # pragma: no cover - jitted
+    rows: np.ndarray,
+    check: int,
+    streak_over: bool,
+    streak: int,
+    streak_limit: int,
+    in_window: int,
+    window_max: int,
+) -> None:
+    """A rule of two parts (BRIEF §4: N in a row, and N of M): the row carries the part that
+    tripped (the streak if both), or the streak."""
+    if not streak_over and in_window > window_max:
+        _put(rows, check, True, in_window, window_max, 0)
+    else:
+        _put(rows, check, streak_over, streak, streak_limit, 0)
+
+
+@njit(cache=True, nogil=True)
 def evaluate_checks(  # pragma: no cover - jitted
     p: Record, rx: Record, m: Record, c: Record, o: Record, now_ns: int, rows: np.ndarray
 ) -> None:
@@ -355,8 +404,24 @@ def evaluate_checks(  # pragma: no cover - jitted
     fault_bit = (m.got & GOT_TPDO1) != 0 and (m.statusword & cia402.SW_FAULT_BIT) != 0
     _put(rows, Check.DRIVE_FAULT_BIT, fault_bit, m.statusword, nan, rx.last_emcy)
     limit = p.pdo_missing_cycles
-    _put(rows, Check.DRIVE_PDO_MISSING, m.missing_drive >= limit, m.missing_drive, limit, 0)
-    _put(rows, Check.SENSOR_PDO_MISSING, m.missing_sensor >= limit, m.missing_sensor, limit, 0)
+    _streak_or_window(
+        rows,
+        Check.DRIVE_PDO_MISSING,
+        m.missing_drive >= limit,
+        m.missing_drive,
+        limit,
+        m.drive_missing_in_window,
+        p.pdo_missing_in_window_max,
+    )
+    _streak_or_window(
+        rows,
+        Check.SENSOR_PDO_MISSING,
+        m.missing_sensor >= limit,
+        m.missing_sensor,
+        limit,
+        m.sensor_missing_in_window,
+        p.pdo_missing_in_window_max,
+    )
     since = now_ns - rx.drive_heartbeat_ns
     lost = p.heartbeat_lost_periods * p.drive_heartbeat_ns
     _put(rows, Check.DRIVE_HEARTBEAT, since > lost, since * 1e-6, lost * 1e-6, 0)
@@ -374,9 +439,13 @@ def evaluate_checks(  # pragma: no cover - jitted
 
     sensor = (m.seen & GOT_SENSOR) != 0  # the motion checks need an angle to judge
     angle = m.angle_rad
-    outside = angle < p.angle_min_rad or angle > p.angle_max_rad
+    outside = sensor and not p.angle_min_rad <= angle <= p.angle_max_rad
+    encoder = m.encoder_angle_rad  # a second opinion, once referenced to the sensor
+    if not outside and m.encoder_referenced:
+        outside = not p.angle_min_rad <= encoder <= p.angle_max_rad
+        angle = encoder
     crossed = p.angle_min_rad if angle < p.angle_min_rad else p.angle_max_rad
-    _put(rows, Check.ANGLE, sensor and outside, math.degrees(angle), math.degrees(crossed), 0)
+    _put(rows, Check.ANGLE, outside, math.degrees(angle), math.degrees(crossed), 0)
     velocity = m.velocity_rad_s
     fast = abs(velocity) > p.velocity_max_rad_s
     top = math.degrees(p.velocity_max_rad_s)
@@ -385,6 +454,15 @@ def evaluate_checks(  # pragma: no cover - jitted
     over = apart > p.disagreement_rad
     most = math.degrees(p.disagreement_rad)
     _put(rows, Check.DISAGREEMENT, sensor and over, math.degrees(apart), most, 0)
+    _streak_or_window(
+        rows,
+        Check.HELD,
+        m.held_run > p.held_cycles_max,
+        m.held_run,
+        p.held_cycles_max,
+        m.held_in_window,
+        p.held_in_window_max,
+    )
     error = abs(o.z1_rad)
     most = math.degrees(p.tracking_error_rad)
     _put(rows, Check.TRACKING, error > p.tracking_error_rad, math.degrees(error), most, 0)

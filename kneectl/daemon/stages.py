@@ -257,22 +257,49 @@ def disagreement_rad(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
+def slide(  # pragma: no cover - jitted
+    history: int, count: int, bit: bool, cycles: int
+) -> tuple[int, int]:
+    """One cycle of an N-of-M window: the history (bit i: i cycles ago) with this cycle's
+    bit in and the one ``cycles`` ago out, and the count of bits set in it."""
+    new = 1 if bit else 0
+    gone = (history >> (cycles - 1)) & 1
+    history = ((history << 1) | new) & ((1 << cycles) - 1)
+    return history, count + new - gone
+
+
+@njit(cache=True, nogil=True)
 def measure(p: Record, rx: Record, m: Record, state: int) -> None:  # pragma: no cover
-    """This SYNC's readings into ``m``; a value not received this cycle is held."""
+    """This SYNC's readings into ``m``; a value not received this cycle is held.
+
+    Each rule that a streak alone would let through counts in an N-of-M window too (BRIEF
+    §4): missing PDOs, disagreeing pairs, held torque cycles. PDOs missing every other cycle
+    never make a streak of two, but fill a window (docs/daemon.md)."""
     got = rx.got
     m.got = got
     m.seen = rx.seen
+    cycles = p.window_cycles
+    missing = False
     if got & GOT_SENSOR:
         m.angle_rad = sensor_angle_rad(p, rx.sensor_counts)
         m.missing_sensor = 0
     elif rx.seen & GOT_SENSOR or state != State.STARTING:
         m.missing_sensor += 1
+        missing = True
+    m.sensor_missing_history, m.sensor_missing_in_window = slide(
+        m.sensor_missing_history, m.sensor_missing_in_window, missing, cycles
+    )
     if got & GOT_TPDO2:
         m.velocity_rad_s = rx.velocity * p.velocity_rad_s_per_unit
+    missing = False
     if (got & GOT_DRIVE) == GOT_DRIVE:
         m.missing_drive = 0
     elif rx.seen & GOT_DRIVE or state != State.STARTING:
         m.missing_drive += 1
+        missing = True
+    m.drive_missing_history, m.drive_missing_in_window = slide(
+        m.drive_missing_history, m.drive_missing_in_window, missing, cycles
+    )
     m.statusword = rx.statusword
     m.drive_state = cia402.decode_state(rx.statusword)
     encoder_angle = rx.position * p.encoder_rad_per_count + m.encoder_offset_rad
@@ -285,10 +312,29 @@ def measure(p: Record, rx: Record, m: Record, state: int) -> None:  # pragma: no
     m.disagreement_rad = apart
     # one reading of the pair may be old (udp delivered a TPDO sent before a machine stall
     # into the next window: docs/reliability.md). It faults after disagreement_cycles in a
-    # row; a cycle before that holds the torque (control)
-    m.disagreement_run = m.disagreement_run + 1 if apart > p.disagreement_rad else 0
-    confirmed = m.disagreement_run >= p.disagreement_cycles
-    m.confirmed_disagreement_rad = apart if confirmed else 0.0
+    # row, or more than disagreement_in_window_max in the window; a cycle before that holds
+    # the torque (control). A cycle without the pair (a gap) neither ends the run nor counts
+    over = apart > p.disagreement_rad
+    pair = (got & (GOT_TPDO1 | GOT_SENSOR)) == (GOT_TPDO1 | GOT_SENSOR)
+    if over:
+        m.disagreement_run += 1
+    elif pair:
+        m.disagreement_run = 0
+    m.disagreement_history, m.disagreement_in_window = slide(
+        m.disagreement_history, m.disagreement_in_window, over, cycles
+    )
+    confirmed = (
+        m.disagreement_run >= p.disagreement_cycles
+        or m.disagreement_in_window > p.disagreement_in_window_max
+    )
+    m.confirmed_disagreement_rad = apart if confirmed and over else 0.0
+    # the torque this cycle is held (control) when the controller's inputs are not all of
+    # this SYNC or the pair disagrees; that many in a row, or in the window, fault
+    stale = (got & GOT_CONTROL_INPUTS) != GOT_CONTROL_INPUTS or m.disagreement_run > 0
+    m.stale = stale
+    held = stale and (TORQUE_STATE_MASK >> state) & 1 != 0
+    m.held_run = m.held_run + 1 if held else 0
+    m.held_history, m.held_in_window = slide(m.held_history, m.held_in_window, held, cycles)
     m.torque_actual_nm = rx.torque_permille * p.nm_per_permille
     if rx.drive_nmt == NmtState.OPERATIONAL:
         m.seen_operational |= 1
@@ -387,6 +433,11 @@ def take_command(  # pragma: no cover - jitted
             rx.sensor_heartbeat_ns = now_ns
             m.missing_drive = 0
             m.missing_sensor = 0
+            m.drive_missing_history = m.drive_missing_in_window = 0
+            m.sensor_missing_history = m.sensor_missing_in_window = 0
+            m.disagreement_history = m.disagreement_in_window = 0
+            m.disagreement_run = 0
+            m.held_history = m.held_in_window = m.held_run = 0
             m.encoder_referenced = False
         elif cmd == Command.SHUTDOWN:
             c.state = State.SHUTTING_DOWN
@@ -599,15 +650,18 @@ def control(  # pragma: no cover - jitted
 ) -> None:
     """One controller step on this SYNC's readings only, with torque on.
 
-    In a cycle without them (a PDO missing: the third in a row faults) the last torque is
+    In a cycle without them (``m.stale``; a PDO missing: the third in a row faults, and
+    limits.held_cycles_max in a row or held_in_window_max in the window) the last torque is
     held and nothing adapts: the held angle against a desired angle that moves on is no
     tracking error, and the controller would drive into it (docs/reliability.md: a soak's
     stall). So is a cycle whose two angles disagree (measure): one of them is wrong, and
     which is not known."""
     if o.torque_on and (TORQUE_STATE_MASK >> c.state) & 1:
-        if (m.got & GOT_CONTROL_INPUTS) != GOT_CONTROL_INPUTS or m.disagreement_run > 0:
-            c.held_cycles += 1  # u and z1 stay the last cycle's
+        if m.stale:
+            c.held_cycles += 1  # u stays the last cycle's
             evaluate(ctl.traj, t_s, ctl.out)  # the desired angle in telemetry moves on
+            # the tracking error (eq. 21) from the newest angle, so its check goes on
+            o.z1_rad = m.angle_rad - ctl.out[O_X1D]
         else:
             ctl.inputs[I_TIME_S] = t_s
             ctl.inputs[I_ANGLE_RAD] = m.angle_rad

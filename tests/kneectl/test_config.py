@@ -250,6 +250,11 @@ def test_the_bench_profile_is_the_shipped_config_but_for_its_tolerances() -> Non
         "limits.pdo_missing_cycles",
         "limits.overruns_in_row",
         "limits.heartbeat_lost_periods",
+        "limits.held_cycles_max",
+        "limits.window_cycles",
+        "limits.pdo_missing_in_window_max",
+        "limits.held_in_window_max",
+        "limits.encoder_disagreement_in_window_max",
         "daemon.drive_heartbeat_consumer_ms",
     }
     for key in changed:  # each one loosens the exoskeleton's value, and says why in its line

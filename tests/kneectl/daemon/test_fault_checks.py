@@ -53,7 +53,8 @@ def healthy(rig: Rig, state: State) -> None:
     m["got"] = m["seen"] = GOT_ALL
     m["statusword"] = 0x0237
     m["drive_state"] = cia402.OPERATION_ENABLED
-    m["angle_rad"] = math.radians(30)
+    m["angle_rad"] = m["encoder_angle_rad"] = math.radians(30)
+    m["encoder_referenced"] = True
     m["seen_operational"] = 3
     c["state"] = state
     c["state_cycles"] = 0
@@ -86,6 +87,11 @@ def _heartbeat(rig: Rig, node: str) -> None:
     rig.rx[f"{node}_heartbeat_ns"] = NOW - lost - 1_000_000  # 1 ms too long
 
 
+def _held(rig: Rig) -> None:
+    rig.m["stale"] = True
+    rig.m["held_run"] = rig.p["held_cycles_max"] + 1
+
+
 # a reading that trips each check (and writes no field another one writes differently)
 TRIP: dict[Check, Callable[[Rig], None]] = {
     Check.NON_FINITE: lambda r: r.o.__setitem__("non_finite", 3),  # z2
@@ -106,6 +112,7 @@ TRIP: dict[Check, Callable[[Rig], None]] = {
     Check.VELOCITY: lambda r: r.m.__setitem__("velocity_rad_s", math.radians(-250)),
     Check.DISAGREEMENT: lambda r: r.m.__setitem__("confirmed_disagreement_rad", math.radians(4)),
     Check.TRACKING: lambda r: None,  # z1, see z1_of
+    Check.HELD: lambda r: _held(r),
     Check.DRIVE_LEFT_OPERATION: _left_operation,
     Check.NO_DRIVE_PDO_YET: lambda r: _late(r, never=GOT_TPDO1),
     Check.NO_SENSOR_PDO_YET: lambda r: _late(r, never=GOT_SENSOR),
@@ -143,6 +150,7 @@ def expected(rig: Rig, check: Check) -> tuple[float, float, int]:
         Check.VELOCITY: (-250.0, math.degrees(p["velocity_max_rad_s"]), 0),
         Check.DISAGREEMENT: (4.0, math.degrees(p["disagreement_rad"]), 0),
         Check.TRACKING: (11.0, math.degrees(p["tracking_error_rad"]), 0),
+        Check.HELD: (p["held_cycles_max"] + 1, p["held_cycles_max"], 0),
         Check.DRIVE_LEFT_OPERATION: (int(m["statusword"]), nan, int(rx["last_emcy"])),
         Check.NO_DRIVE_PDO_YET: (int(c["state_cycles"]), timeout_cycles(rig), 0),
         Check.NO_SENSOR_PDO_YET: (int(c["state_cycles"]), timeout_cycles(rig), 0),
@@ -231,7 +239,7 @@ def test_healthy_readings_trip_nothing_in_any_state(cfg: Config) -> None:
 PAIRS = list(itertools.combinations(ORDER, 2))  # (upper, lower) in priority order
 EXCLUSIVE = {
     (upper, lower)
-    for upper in (Check.TRACKING, Check.DRIVE_LEFT_OPERATION)
+    for upper in (Check.HELD, Check.TRACKING, Check.DRIVE_LEFT_OPERATION)
     for lower in (Check.NO_DRIVE_PDO_YET, Check.NO_SENSOR_PDO_YET, Check.STATE_TIMEOUT)
 }  # torque states against the states that wait for the drive: never checked in one state
 
@@ -288,18 +296,26 @@ def reference(rig: Rig, z1_rad: float) -> dict[Check, bool]:
         Check.DRIVE_EMCY: rx["drive_emcy"] > 0,
         Check.SENSOR_EMCY: rx["sensor_emcy"] > 0,
         Check.DRIVE_FAULT_BIT: bool(m["got"] & GOT_TPDO1) and bool(m["statusword"] & 0x0008),
-        Check.DRIVE_PDO_MISSING: m["missing_drive"] >= lim.pdo_missing_cycles,
-        Check.SENSOR_PDO_MISSING: m["missing_sensor"] >= lim.pdo_missing_cycles,
+        Check.DRIVE_PDO_MISSING: m["missing_drive"] >= lim.pdo_missing_cycles
+        or m["drive_missing_in_window"] > lim.pdo_missing_in_window_max,
+        Check.SENSOR_PDO_MISSING: m["missing_sensor"] >= lim.pdo_missing_cycles
+        or m["sensor_missing_in_window"] > lim.pdo_missing_in_window_max,
         Check.DRIVE_HEARTBEAT: NOW - rx["drive_heartbeat_ns"] > hb * dm.drive_heartbeat_ms,
         Check.SENSOR_HEARTBEAT: NOW - rx["sensor_heartbeat_ns"] > hb * dm.sensor_heartbeat_ms,
         Check.DRIVE_NMT: bool(m["seen_operational"] & 1) and rx["drive_nmt"] != 0x05,
         Check.SENSOR_NMT: bool(m["seen_operational"] & 2) and rx["sensor_nmt"] != 0x05,
         Check.OVERRUNS: c["overrun_streak"] >= lim.overruns_in_row,
         Check.SEND_FAILED: c["send_errors"] >= lim.pdo_missing_cycles,
-        Check.ANGLE: sensor and not p["angle_min_rad"] <= angle <= p["angle_max_rad"],
+        Check.ANGLE: (sensor and not p["angle_min_rad"] <= angle <= p["angle_max_rad"])
+        or (
+            bool(m["encoder_referenced"])
+            and not p["angle_min_rad"] <= m["encoder_angle_rad"] <= p["angle_max_rad"]
+        ),
         Check.VELOCITY: sensor and abs(m["velocity_rad_s"]) > p["velocity_max_rad_s"],
         Check.DISAGREEMENT: sensor and m["confirmed_disagreement_rad"] > p["disagreement_rad"],
         Check.TRACKING: abs(z1_rad) > p["tracking_error_rad"],
+        Check.HELD: m["held_run"] > lim.held_cycles_max
+        or m["held_in_window"] > lim.held_in_window_max,
         Check.DRIVE_LEFT_OPERATION: c["state_cycles"] > 2
         and bool(m["got"] & GOT_TPDO1)
         and cia402.decode_state(int(m["statusword"])) != cia402.OPERATION_ENABLED,
@@ -321,6 +337,7 @@ def readings(draw: Any, cfg: Config) -> dict[str, Any]:
     hb_ns = lim.heartbeat_lost_periods * dm.drive_heartbeat_ms * 1_000_000
     codes = st.sampled_from([-1, 0, 0x2310, 0x8130]) | st.integers(-1, 0xFFFF)
     counts = st.integers(0, 3 * max(lim.pdo_missing_cycles, lim.overruns_in_row))
+    windows = st.integers(0, lim.window_cycles)
     return {
         "state": draw(st.sampled_from(list(State))),
         "state_cycles": draw(st.sampled_from([0, 2, 3]) | st.integers(0, 4 * timeout)),
@@ -344,6 +361,12 @@ def readings(draw: Any, cfg: Config) -> dict[str, Any]:
         "angle_deg": draw(_near(lim.angle_max_deg, 20) | _near(lim.angle_min_deg, 20)),
         "velocity_dps": draw(_near(lim.velocity_max_dps, 50) | _near(-lim.velocity_max_dps, 50)),
         "apart_deg": draw(st.just(0.0) | _near(lim.encoder_disagreement_deg, 2)),
+        "missing_drive_in_window": draw(windows),
+        "missing_sensor_in_window": draw(windows),
+        "held_run": draw(st.integers(0, 2 * lim.held_cycles_max + 2)),
+        "held_in_window": draw(windows),
+        "encoder_referenced": draw(st.booleans()),
+        "encoder_deg": draw(_near(lim.angle_max_deg, 20) | _near(lim.angle_min_deg, 20)),
         "non_finite": draw(st.sampled_from([0, 0, 0, 1, 2, 3, 4, 5])),
         "z1_deg": draw(_near(lim.tracking_error_deg, 5) | _near(-lim.tracking_error_deg, 5)),
     }
@@ -365,6 +388,12 @@ def _apply(rig: Rig, r: dict[str, Any]) -> None:
     m["velocity_rad_s"] = math.radians(r["velocity_dps"])
     m["confirmed_disagreement_rad"] = math.radians(r["apart_deg"])
     rig.o["non_finite"] = r["non_finite"]
+    m["drive_missing_in_window"] = r["missing_drive_in_window"]
+    m["sensor_missing_in_window"] = r["missing_sensor_in_window"]
+    m["held_run"], m["held_in_window"] = r["held_run"], r["held_in_window"]
+    m["stale"] = r["held_run"] > 0
+    m["encoder_referenced"] = r["encoder_referenced"]
+    m["encoder_angle_rad"] = math.radians(r["encoder_deg"])
 
 
 CFG = load_config()
@@ -397,7 +426,7 @@ def _motion(
     rig: Rig, angle_rad: float, velocity_rad_s: float, apart_rad: float
 ) -> tuple[int, float]:
     healthy(rig, State.ENABLED)
-    rig.m["angle_rad"] = angle_rad
+    rig.m["angle_rad"] = rig.m["encoder_angle_rad"] = angle_rad
     rig.m["velocity_rad_s"] = velocity_rad_s
     rig.m["confirmed_disagreement_rad"] = apart_rad
     check = run_checks(rig)
@@ -418,6 +447,41 @@ def test_motion_checks_in_their_order(cfg: Config) -> None:
     assert code == Fault.VELOCITY_LIMIT and value == pytest.approx(-201.0)
     code, value = _motion(rig, 0.5, 0.0, math.radians(3.1))
     assert code == Fault.ENCODER_DISAGREEMENT and value == pytest.approx(3.1)
+
+
+def test_the_encoder_angle_is_checked_against_the_angle_limits_too(cfg: Config) -> None:
+    rig = Rig(cfg)
+    healthy(rig, State.RUNNING)
+    rig.m["encoder_angle_rad"] = math.radians(67)  # the sensor says 30°
+    assert run_checks(rig) == Check.ANGLE
+    assert rig.records.checks[Check.ANGLE]["value"] == pytest.approx(67)
+    rig.m["encoder_referenced"] = False  # not yet a second opinion
+    assert run_checks(rig) == -1
+
+
+@pytest.mark.parametrize(
+    ("check", "run", "window"),
+    [
+        (Check.DRIVE_PDO_MISSING, "missing_drive", "drive_missing_in_window"),
+        (Check.SENSOR_PDO_MISSING, "missing_sensor", "sensor_missing_in_window"),
+        (Check.HELD, "held_run", "held_in_window"),
+    ],
+)
+def test_the_window_part_of_a_rule_carries_its_count_and_its_n(
+    cfg: Config, check: Check, run: str, window: str
+) -> None:
+    lim = cfg.limits
+    n = lim.held_in_window_max if check == Check.HELD else lim.pdo_missing_in_window_max
+    rig = Rig(cfg)
+    healthy(rig, State.RUNNING)
+    rig.m[run] = 1  # no streak
+    rig.m["stale"] = True
+    rig.m[window] = n
+    assert run_checks(rig) == -1  # at most N
+    rig.m[window] = n + 1
+    assert run_checks(rig) == check
+    row = rig.records.checks[check]
+    assert (row["value"], row["limit"]) == (n + 1, n)
 
 
 def test_fault_descriptions_name_reason_value_and_meaning() -> None:

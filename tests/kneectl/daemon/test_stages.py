@@ -241,6 +241,85 @@ def test_a_disagreement_is_confirmed_after_its_cycles_in_a_row(rig: Rig) -> None
     assert m["disagreement_run"] == 0 and m["confirmed_disagreement_rad"] == 0.0
 
 
+def test_a_gap_does_not_end_a_disagreement(rig: Rig) -> None:
+    p, m = rig.p, rig.m
+    _readings(rig, GOT_ALL, 0, 0)
+    stages.measure(p, rig.rx, m, int(State.ENABLED))  # referenced at 0
+    off = round(1.5 * p["disagreement_rad"] / p["encoder_rad_per_count"])
+    _readings(rig, GOT_ALL, 0, off)
+    stages.measure(p, rig.rx, m, int(State.ENABLED))
+    _readings(rig, GOT_TPDO1 | GOT_TPDO2, 0, off)  # no sensor PDO: no pair, no verdict
+    stages.measure(p, rig.rx, m, int(State.ENABLED))
+    assert m["disagreement_run"] == 1 and m["stale"]
+    _readings(rig, GOT_ALL, 0, off)
+    stages.measure(p, rig.rx, m, int(State.ENABLED))
+    assert m["disagreement_run"] == 2 and m["confirmed_disagreement_rad"] > 0
+
+
+def _every_other(rig: Rig, cycles: int, bad: int) -> list[tuple[int, int]]:
+    """measure over ``cycles`` RUNNING cycles, only ``bad`` PDOs in every other one: the
+    drive's missing count in the window and its streak, by cycle."""
+    counts = []
+    for i in range(cycles):
+        _readings(rig, bad if i % 2 else GOT_ALL, 0, 0)
+        stages.measure(rig.p, rig.rx, rig.m, int(State.RUNNING))
+        counts.append((int(rig.m["drive_missing_in_window"]), int(rig.m["missing_drive"])))
+    return counts
+
+
+def test_pdos_missing_every_other_cycle_fill_the_window_and_never_a_streak(rig: Rig) -> None:
+    p, m = rig.p, rig.m
+    cycles, n = int(p["window_cycles"]), int(p["pdo_missing_in_window_max"])
+    counts = _every_other(rig, 2 * cycles, GOT_SENSOR | GOT_TPDO2)
+    assert max(streak for _count, streak in counts) == 1  # the streak never grows
+    assert counts[2 * n + 1][0] == n + 1  # more than N after 2N + 2 cycles
+    assert counts[-1][0] == cycles // 2  # half the window, for ever
+    # the held torque counts the same way (the velocity is in TPDO2: here it comes)
+    assert m["held_in_window"] == 0
+    rig2 = Rig(rig.cfg)
+    _every_other(rig2, 2 * cycles, GOT_TPDO1 | GOT_TPDO2)  # no angle
+    assert rig2.m["held_in_window"] == cycles // 2 and rig2.m["held_run"] <= 1
+    assert rig2.m["sensor_missing_in_window"] == cycles // 2
+
+
+def test_disagreeing_pairs_every_other_cycle_are_confirmed_by_the_window(rig: Rig) -> None:
+    p, m = rig.p, rig.m
+    _readings(rig, GOT_ALL, 0, 0)
+    stages.measure(p, rig.rx, m, int(State.RUNNING))  # referenced at 0
+    off = round(1.5 * p["disagreement_rad"] / p["encoder_rad_per_count"])
+    n = int(p["disagreement_in_window_max"])
+    confirmed = []
+    for i in range(4 * n):
+        _readings(rig, GOT_ALL, 0, off if i % 2 else 0)
+        stages.measure(p, rig.rx, m, int(State.RUNNING))
+        confirmed.append(m["confirmed_disagreement_rad"] > 0)
+        assert m["disagreement_run"] <= 1
+    assert confirmed.index(True) == 2 * (n + 1) - 1  # the (N+1)th disagreeing pair
+
+
+def test_held_cycles_count_in_torque_states_only(rig: Rig) -> None:
+    for state in State:
+        r = Rig(rig.cfg)
+        _readings(r, GOT_TPDO1 | GOT_TPDO2, 0, 0)
+        stages.measure(r.p, r.rx, r.m, int(state))
+        torque = state in (State.ENABLED, State.RUNNING, State.STOPPING)
+        assert (r.m["held_run"], r.m["held_in_window"]) == ((1, 1) if torque else (0, 0))
+
+
+def test_a_window_forgets_what_is_older_than_its_cycles() -> None:
+    history, count = 0, 0
+    for _ in range(5):
+        history, count = stages.slide(history, count, True, 8)
+    for _ in range(7):
+        history, count = stages.slide(history, count, False, 8)
+    assert count == 1 and history == 0b1000_0000
+    history, count = stages.slide(history, count, False, 8)
+    assert (history, count) == (0, 0)
+    for _ in range(100):
+        history, count = stages.slide(history, count, True, 62)
+    assert count == 62 and history == (1 << 62) - 1
+
+
 def test_measure_notes_each_node_once_operational(rig: Rig) -> None:
     rig.rx["drive_nmt"] = 0x05
     stages.measure(rig.p, rig.rx, rig.m, int(State.STARTING))
@@ -358,6 +437,13 @@ def test_reset_clears_the_latch_and_restarts_the_watchers(rig: Rig) -> None:
     c["overrun_streak"] = 9
     rx["drive_emcy"], rx["sensor_emcy"] = 0x2310, 0x7300
     m["missing_drive"], m["missing_sensor"], m["encoder_referenced"] = 5, 6, True
+    windows = [
+        f"{rule}_{part}"
+        for rule in ("drive_missing", "sensor_missing", "disagreement", "held")
+        for part in ("history", "in_window")
+    ] + ["held_run", "disagreement_run"]
+    for name in windows:
+        m[name] = 7
     assert _command(rig, Command.RESET) == RESULT_ACCEPTED
     assert (c["state"], c["reset_step"], c["fault_code"], c["fault_error_code"]) == (
         State.RESETTING,
@@ -368,6 +454,7 @@ def test_reset_clears_the_latch_and_restarts_the_watchers(rig: Rig) -> None:
     assert (rx["drive_emcy"], rx["sensor_emcy"]) == (-1, -1)
     assert (rx["drive_heartbeat_ns"], rx["sensor_heartbeat_ns"]) == (77, 77)
     assert (m["missing_drive"], m["missing_sensor"], m["encoder_referenced"]) == (0, 0, False)
+    assert all(m[name] == 0 for name in windows)  # the N-of-M windows start empty
     assert c["overrun_streak"] == 0
 
 
@@ -528,6 +615,10 @@ def _control(rig: Rig, state: State, got: int, t_s: float = 0.01) -> None:
     rig.c["state"] = state
     rig.o["torque_on"] = state in (State.ENABLED, State.RUNNING, State.STOPPING)
     rig.m["got"] = got
+    # what measure decides: this SYNC's angle and velocity not both in, or a disagreement
+    rig.m["stale"] = (got & (GOT_SENSOR | GOT_TPDO2)) != GOT_SENSOR | GOT_TPDO2 or bool(
+        rig.m["disagreement_run"] > 0
+    )
     stages.control(rig.m, rig.c, rig.mo, rig.o, rig.ctl, t_s)
 
 
@@ -540,6 +631,8 @@ def test_control_steps_on_this_syncs_readings_and_holds_without_them(rig: Rig) -
     rig.m["angle_rad"] = 0.5
     _control(rig, State.ENABLED, GOT_TPDO1 | GOT_TPDO2)  # no angle this SYNC
     assert rig.o["u_nm"] == u and rig.c["held_cycles"] == 1
+    # the tracking error goes on from the newest angle (the check must see a stall grow)
+    assert rig.o["z1_rad"] == pytest.approx(0.5 - rig.ctl.out[O_X1D])
     rig.m["disagreement_run"] = 1  # the two angles disagree: which is wrong is not known
     _control(rig, State.ENABLED, GOT_ALL)
     assert rig.o["u_nm"] == u and rig.c["held_cycles"] == 2
