@@ -31,6 +31,8 @@ SUB_UNDER_VOLTAGE = 7
 SUB_DISTURBANCE_NM = 8
 SUB_SENSOR_STUCK = 9
 SUB_SENSOR_JUMP_DEG = 10
+SUB_DROP_EVERY_SYNCS = 11
+SUB_SENSOR_JUMP_EVERY_SYNCS = 12
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +57,8 @@ FAULTS: tuple[FaultSpec, ...] = (
     *_both("heartbeat_silent", SUB_HEARTBEAT_SILENT, "1: heartbeats stop, PDOs and SDO go on"),
     *_both("drop_tpdos", SUB_DROP_TPDO_SYNCS, "N: no TPDO of this node at the next N SYNCs "
            "(reads back what is left)"),
+    *_both("drop_every", SUB_DROP_EVERY_SYNCS, "K: no TPDO of this node at every K-th SYNC, "
+           "for ever (2: every other; an intermittent connector); 0: off"),
     *_both("delay_tpdos_us", SUB_TPDO_DELAY_US, "D: every TPDO leaves D µs after its SYNC "
            "(0: at once)"),
     *_both("malformed_tpdos", SUB_MALFORMED_TPDO_SYNCS, "N: TPDO1 of the next N SYNCs goes "
@@ -69,6 +73,8 @@ FAULTS: tuple[FaultSpec, ...] = (
               "1: the position value freezes at its current value"),
     FaultSpec("sensor.jump_deg", "sensor", SUB_SENSOR_JUMP_DEG, float,
               "degrees added to the reading (REAL32), held until changed"),
+    FaultSpec("sensor.jump_every", "sensor", SUB_SENSOR_JUMP_EVERY_SYNCS, int,
+              "K: the jump only at every K-th SYNC (2: every other); 0: at every SYNC"),
 )
 
 _BY_NAME = {f.name: f for f in FAULTS}

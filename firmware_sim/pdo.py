@@ -43,6 +43,7 @@ from firmware_sim.layout import (
     MAX_ENTRIES,
     MAX_PDOS,
     NEVER_NS,
+    O_DROP_EVERY_SYNCS,
     O_DROP_TPDO_SYNCS,
     O_ERROR_REGISTER,
     O_MALFORMED_TPDO_SYNCS,
@@ -363,6 +364,9 @@ def sync_tpdos(a: SimArrays, node: int, now_ns: int) -> None:  # pragma: no cove
     obj = a.obj
     if obj[node, O_DROP_TPDO_SYNCS]:
         obj[node, O_DROP_TPDO_SYNCS] -= 1
+        return
+    every = int(obj[node, O_DROP_EVERY_SYNCS])
+    if every > 0 and a.cycle[0].syncs % every == 0:
         return
     short = False
     if obj[node, O_MALFORMED_TPDO_SYNCS]:

@@ -29,6 +29,7 @@ from firmware_sim.layout import (
     O_PRESET,
     O_RESOLUTION,
     O_SENSOR_JUMP_DEG,
+    O_SENSOR_JUMP_EVERY_SYNCS,
     O_SENSOR_STUCK,
     SENSOR,
     SimArrays,
@@ -108,7 +109,8 @@ def measured_angle_rad(a: SimArrays) -> float:  # pragma: no cover - jitted
     if s.noise_rad > 0:
         angle += s.noise_rad * gauss(a.sensor)
     jump_deg = a.obj[SENSOR, O_SENSOR_JUMP_DEG]
-    if jump_deg:
+    every = int(a.obj[SENSOR, O_SENSOR_JUMP_EVERY_SYNCS])
+    if jump_deg and (every <= 0 or a.cycle[0].syncs % every == 0):
         angle += math.radians(jump_deg)
     if int(a.obj[SENSOR, O_OPERATING_PARAMETERS]) & CODE_SEQUENCE_DOWN:
         angle = -angle

@@ -3,6 +3,7 @@ the bus."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 import time
@@ -116,6 +117,22 @@ def test_drop_n_tpdos(firmware_sim: SimProcess, bus_spec: BusSpec, sync_period: 
         assert m.drive.sdo[FI][3].raw == 0
 
 
+def test_drop_every_kth_tpdo(firmware_sim: SimProcess, bus_spec: BusSpec,
+                             sync_period: float) -> None:
+    """An intermittent connector: every other SYNC without the node's TPDOs, for ever."""
+    with Master(bus_spec, sync_period) as m:
+        m.nmt(NMT_START)
+        m.run(3)
+        m.sensor.sdo[FI][11].raw = 2
+        cycles = m.run(12, wait_s=0.3)
+        missing = [SENSOR_TPDO1 not in c.frames for c in cycles]
+        assert sum(missing) == 6 and all(a != b for a, b in itertools.pairwise(missing))
+        assert all(DRIVE_TPDO1 in c.frames for c in cycles)
+        assert m.sensor.sdo[FI][11].raw == 2  # it stays
+        m.sensor.sdo[FI][11].raw = 0
+        assert all(SENSOR_TPDO1 in c.frames for c in m.run(4))
+
+
 def test_delay_tpdos(firmware_sim: SimProcess, bus_spec: BusSpec, sync_period: float) -> None:
     delay_s = 0.030
     with Master(bus_spec, sync_period) as m:
@@ -193,6 +210,13 @@ def test_sensor_stuck_and_jump(firmware_sim: SimProcess, bus_spec: BusSpec,
         cycle = m.cycle(rpdo1(0x00))
         encoder_deg = math.degrees(cycle.i32(DRIVE_TPDO1, 2) / COUNTS_PER_RAD)
         assert sensor_deg(cycle.u32(SENSOR_TPDO1)) - encoder_deg == pytest.approx(10.0, abs=0.3)
+        m.sensor.sdo[FI][12].raw = 2  # the jump at every other SYNC only
+        jumps = []
+        for c in m.run(8, rpdo1(0x00)):
+            encoder_deg = math.degrees(c.i32(DRIVE_TPDO1, 2) / COUNTS_PER_RAD)
+            jumps.append(sensor_deg(c.u32(SENSOR_TPDO1)) - encoder_deg > 5.0)
+        assert sum(jumps) == 4 and all(a != b for a, b in itertools.pairwise(jumps))
+        m.sensor.sdo[FI][12].raw = 0
         m.sensor.sdo[FI][10].raw = 0.0
 
 

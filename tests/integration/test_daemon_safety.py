@@ -49,6 +49,7 @@ SENSOR_TPDO1 = 0x182
 # firmware_sim's 0x5F00 sub-indices (firmware_sim/faults.py, docs/firmware_sim.md)
 SILENT, HEARTBEAT_SILENT, DROP_TPDOS, DELAY_US, MALFORMED = 1, 2, 3, 4, 5
 OVER_CURRENT, UNDER_VOLTAGE, DISTURBANCE_NM, SENSOR_STUCK, SENSOR_JUMP_DEG = 6, 7, 8, 9, 10
+DROP_EVERY, SENSOR_JUMP_EVERY = 11, 12
 
 SAFE_DRIVE_STATES = (C.QUICK_STOP_ACTIVE, C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON)
 TORQUE_FREE_STATES = (C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON, C.NOT_READY)
@@ -354,6 +355,53 @@ def test_sensor_pdos_missing_below_the_limit_hold_the_torque(rig: Rig) -> None:
     with_angle = [i for i, (seen, _) in enumerate(cycles[:200]) if seen and i > 0]
     changed = sum(cycles[i][1] != cycles[i - 1][1] for i in with_angle)
     assert changed > len(with_angle) // 4, (changed, len(with_angle))
+
+
+EXOSKELETON_WINDOWS = {
+    f"limits.{key}": getattr(SHIPPED.limits, key)
+    for key in (
+        "window_cycles",
+        "pdo_missing_in_window_max",
+        "encoder_disagreement_in_window_max",
+        "held_in_window_max",
+    )
+}
+
+
+@needs_fast_loop
+@pytest.mark.daemon_edits(EXOSKELETON_WINDOWS)
+def test_pdos_missing_every_other_cycle_fault_within_the_window(rig: Rig) -> None:
+    """An intermittent connector: the sensor's TPDO at every other SYNC only, for ever.
+    Never two in a row (the streak rule alone held the torque on every other cycle for
+    ever); more than N of the last M: FAULT by the (N+1)th missing one, 2(N+1) SYNCs."""
+    n = SHIPPED.limits.pdo_missing_in_window_max
+    rig.enable()
+    status = rig.trip(SENSOR, DROP_EVERY, 2, "sensor_pdo_missing")
+    assert (status["fault"]["value"], status["fault"]["limit_value"]) == (n + 1, n)
+    assert rig.safe_state_syncs() <= 3
+    detection = rig.figures["detection_syncs"]
+    assert detection <= 2 * (n + 1) + 1, detection  # + the SYNC the SDO answer straddled
+    rig.clear_and_reset(SENSOR, DROP_EVERY, 0)
+
+
+@needs_fast_loop
+@pytest.mark.daemon_edits(EXOSKELETON_WINDOWS)
+def test_disagreement_every_other_cycle_faults_within_the_window(rig: Rig) -> None:
+    """The sensor 5° off at every other SYNC: never two disagreeing pairs in a row (the
+    streak rule, 2, never trips), more than N of the last M do."""
+    n = SHIPPED.limits.encoder_disagreement_in_window_max
+    rig.enable(hold_deg=20.0)
+    rig.watch.inject(SENSOR, SENSOR_JUMP_EVERY, 2)
+    status = rig.trip(SENSOR, SENSOR_JUMP_DEG, 5.0, "encoder_disagreement")
+    assert 3.0 < status["fault"]["value"] < 7.0
+    assert status["fault"]["limit_value"] == pytest.approx(
+        SHIPPED.limits.encoder_disagreement_deg
+    )
+    assert rig.safe_state_syncs() <= 3
+    detection = rig.figures["detection_syncs"]
+    assert detection <= 2 * (n + 1) + 1, detection
+    rig.watch.inject(SENSOR, SENSOR_JUMP_EVERY, 0)
+    rig.clear_and_reset(SENSOR, SENSOR_JUMP_DEG, 0.0)
 
 
 @pytest.mark.daemon_edits(EXOSKELETON_PDO_LIMIT)
