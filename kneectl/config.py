@@ -24,6 +24,10 @@ from kneectl.bus.timing import cycle_answer_wire_s
 
 __all__ = [
     "BENCH_PROFILE",
+    "ENVELOPE",
+    "LOST_DETECTION_MAX_S",
+    "QUICK_STOP_RAMP_CODES",
+    "Bound",
     "BusConfig",
     "Check",
     "Config",
@@ -47,12 +51,15 @@ __all__ = [
     "WearerConfig",
     "between",
     "build",
+    "check_envelope",
     "default_config_path",
     "default_path",
     "edited_yaml",
     "ge",
     "gt",
     "load_config",
+    "lost_detections_s",
+    "most_lost_cycles",
     "one_of",
     "parse_config",
     "parse_document",
@@ -496,6 +503,18 @@ class Config:
                 f"exceeds what the drive can give ({drive_max_nm:.1f} N·m at "
                 f"drive.max_torque_permille = {self.drive.max_torque_permille})",
             )
+        check_envelope(self)
+        gait, lim = self.trajectory.gait, self.limits
+        # the gait's fit spans exactly [min_angle_deg, max_angle_deg] (kneectl/control/
+        # trajectory.py: gait_shape scales it so; tests/kneectl/test_config.py samples it)
+        low, high = gait.min_angle_deg, gait.max_angle_deg
+        if low < lim.soft_angle_min_deg or high > lim.soft_angle_max_deg:
+            raise ConfigError(
+                "trajectory.gait.min_angle_deg",
+                f"the gait's range [{gait.min_angle_deg:g}, {gait.max_angle_deg:g}]° must lie "
+                f"within the soft limits [{lim.soft_angle_min_deg:g}, "
+                f"{lim.soft_angle_max_deg:g}]°",
+            )
 
 
     def _check_adaptation_condition(self) -> None:
@@ -517,6 +536,136 @@ class Config:
                 f"(J = {inertia_kgm2:.2f} kg·m²), or the RBF network cannot learn "
                 "(docs/controller.md §3)",
             )
+
+
+# --- the safety envelope (BRIEF §4): what no config may loosen -------------------------------
+
+LOST_DETECTION_MAX_S = 0.2  # every "lost" detection, and the drive's heartbeat consumer
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class Bound:
+    """One fixed bound of the envelope: the key it bounds, the bound, and why."""
+
+    key: str
+    low: float | None
+    high: float | None
+    reason: str
+
+
+# The one table of fixed bounds. A config may tighten each limit, never loosen it past these
+# (BRIEF §4); a config outside is refused with the key and the bound, before the bus.
+ENVELOPE: tuple[Bound, ...] = (
+    Bound("limits.angle_min_deg", -10.0, None, "the exoskeleton's mechanical stop in extension"),
+    Bound(
+        "limits.angle_max_deg",
+        None,
+        120.0,
+        "the mechanical stop in flexion (and far from the sensor's wrap at ±180°, past which "
+        "an upper limit never trips)",
+    ),
+    Bound(
+        "limits.velocity_max_dps",
+        None,
+        250.0,
+        "1.25 × BRIEF §4's 200 °/s; no gait here needs more (2 km/h peaks at 197 °/s), and a "
+        "higher trip only lets a runaway go further",
+    ),
+    Bound(
+        "limits.torque_max_nm",
+        None,
+        60.0,
+        "the compiled-in ceiling: BRIEF §4's 60 N·m, the actuator's rating (0x6076 × 0x6072 "
+        "through the gear is checked as well)",
+    ),
+    Bound(
+        "limits.tracking_error_deg",
+        None,
+        20.0,
+        "twice BRIEF §4's 10°: past it the check would no longer catch a diverging controller "
+        "before the angle limits do",
+    ),
+    Bound(
+        "limits.encoder_disagreement_deg",
+        None,
+        10.0,
+        "a sensor 10° off is a broken sensor; more would let the controller follow it",
+    ),
+    Bound(
+        "trajectory.gait.limit_fraction",
+        None,
+        0.8,
+        "BRIEF §4: a gait's peak speed (and torque) at most 0.8 × the limit, the margin for "
+        "the feedback's own effort",
+    ),
+    Bound(
+        "daemon.drive_heartbeat_consumer_ms",
+        None,
+        LOST_DETECTION_MAX_S * 1000,
+        "BRIEF §4: the drive stops by itself within 200 ms of the master's last heartbeat",
+    ),
+)
+# 0x605A codes that brake on a ramp (CiA 402): 1, 5 the slow-down ramp, 2, 6 the quick-stop
+# ramp (then SWITCH ON DISABLED, or staying in QUICK STOP ACTIVE). 0 lets the leg fall (the
+# power stage off at once); 3, 4, 7, 8 brake at the current or voltage limit, with no ramp.
+QUICK_STOP_RAMP_CODES = (1, 2, 5, 6)
+
+
+def lost_detections_s(cfg: Config) -> tuple[tuple[str, float], ...]:
+    """Each "lost" detection and how long it takes at the longest, in seconds (BRIEF §4:
+    each ≤ LOST_DETECTION_MAX_S). The N-of-M window's is its length M."""
+    lim, period_s = cfg.limits, cfg.loop.period_s
+    heartbeat_s = max(cfg.daemon.drive_heartbeat_ms, cfg.daemon.sensor_heartbeat_ms) * 1e-3
+    return (
+        ("limits.pdo_missing_cycles", lim.pdo_missing_cycles * period_s),
+        ("limits.held_cycles_max", (lim.held_cycles_max + 1) * period_s),
+        ("limits.window_cycles", lim.window_cycles * period_s),
+        ("limits.encoder_disagreement_cycles", lim.encoder_disagreement_cycles * period_s),
+        ("limits.overruns_in_row", lim.overruns_in_row * period_s),
+        ("limits.heartbeat_lost_periods", lim.heartbeat_lost_periods * heartbeat_s),
+    )
+
+
+def most_lost_cycles(period_s: float) -> int:
+    """The most cycles a "lost" detection may count at this loop period (the envelope's)."""
+    return math.floor(LOST_DETECTION_MAX_S / period_s + 1e-9)
+
+
+def _value(cfg: Config, key: str) -> Any:
+    node: Any = cfg
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def check_envelope(cfg: Config) -> None:
+    """Refuse a config outside the fixed envelope, naming the key and the bound."""
+    for b in ENVELOPE:
+        value = _value(cfg, b.key)
+        if b.low is not None and value < b.low:
+            raise ConfigError(
+                b.key, f"{value:g} is below the safety envelope's {b.low:g} ({b.reason})"
+            )
+        if b.high is not None and value > b.high:
+            raise ConfigError(
+                b.key, f"{value:g} is above the safety envelope's {b.high:g} ({b.reason})"
+            )
+    for key, took_s in lost_detections_s(cfg):
+        if took_s > LOST_DETECTION_MAX_S + 1e-12:
+            raise ConfigError(
+                key,
+                f"detects a loss after {took_s * 1e3:g} ms, above the safety envelope's "
+                f"{LOST_DETECTION_MAX_S * 1e3:g} ms (BRIEF §4: every lost detection; at "
+                f"loop.period_s = {cfg.loop.period_s:g} s that is "
+                f"{most_lost_cycles(cfg.loop.period_s)} cycles)",
+            )
+    code = cfg.daemon.quick_stop_option_code
+    if code not in QUICK_STOP_RAMP_CODES:
+        raise ConfigError(
+            "daemon.quick_stop_option_code",
+            f"{code} is outside the safety envelope: one of {QUICK_STOP_RAMP_CODES} (a quick "
+            "stop that brakes on a ramp; 0 lets the leg fall)",
+        )
 
 
 # --- the schema helper: the generic builder -----------------------------------------------

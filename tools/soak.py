@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 from bench_loop import run_bare  # noqa: E402
 
 from kneectl.bus.spec import BusSpec  # noqa: E402
-from kneectl.config import BENCH_PROFILE, edited_yaml  # noqa: E402
+from kneectl.config import BENCH_PROFILE, edited_yaml, most_lost_cycles  # noqa: E402
 from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.layout import State  # noqa: E402
@@ -52,7 +52,7 @@ RSS_LIMIT_MB = 1.0
 # The bench profile (the machine's stalls, etc/kneectl-bench.yaml): what a soak measures is
 # memory, drops and faults of the software over time, not this VM's scheduling; overruns are
 # counted and compared with the bare reference loop instead of ending the run.
-SOAK_EDITS = {"limits.overruns_in_row": 1000}
+SOAK_EDITS = {"limits.overruns_in_row": most_lost_cycles(0.001)}  # the envelope's most: 200 ms
 
 
 def rss_kb(pid: int) -> int:

@@ -36,14 +36,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from tests.busutil import running_firmware_sim, unique_bus_spec  # noqa: E402
-from tests.integration.daemon_util import running_daemon  # noqa: E402
+from tests.integration.daemon_util import loosest_lost_detections, running_daemon  # noqa: E402
 
 MAX_LAG_PERIODS = 120
-OUT_OF_THE_WAY = {
-    "limits.pdo_missing_cycles": 1000,
-    "limits.overruns_in_row": 1000,
-    "limits.heartbeat_lost_periods": 1000,
-    "limits.tracking_error_deg": 60.0,
+OUT_OF_THE_WAY = {  # the loosest the safety envelope allows (kneectl/config.py)
+    **loosest_lost_detections(0.001),
+    "limits.tracking_error_deg": 20.0,
 }
 
 STARVER = textwrap.dedent(

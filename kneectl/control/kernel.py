@@ -225,12 +225,12 @@ def control_step(  # pragma: no cover - jitted; checked against tests' numpy ref
     u_prev = state[S_U_PREV]
     slew = p[P_SLEW_PER_PERIOD]
     u = u_sat
-    # written so that a NaN reference gives a NaN u (then 0 is sent and the daemon faults:
-    # stages.torque_output), not a full step past the slew limit
-    if not u <= u_prev + slew:
+    if u > u_prev + slew:
         u = u_prev + slew
-    elif not u >= u_prev - slew:
+    elif u < u_prev - slew:
         u = u_prev - slew
+    elif math.isnan(u_prev):  # no reference: NaN (then 0 is sent and the daemon faults,
+        u = u_prev  # stages.torque_output), not a full step past the slew limit
     slew_limited = u != u_sat
 
     adapted = rbf_on and not ((saturated or slew_limited) and p[P_FREEZE_WHEN_SATURATED] != 0.0)

@@ -102,12 +102,6 @@ FAULT_TABLE = (
         "limits.encoder_disagreement_deg",
     ),
     FaultRow(
-        Fault.TORQUE_HELD,
-        "torque held without fresh readings too often",
-        "cycles",
-        "limits.held_cycles_max (in a row) / held_in_window_max",
-    ),
-    FaultRow(
         Fault.DRIVE_PDO_MISSING,
         "drive PDO missing",
         "cycles",
@@ -152,6 +146,12 @@ FAULT_TABLE = (
     FaultRow(Fault.BUS_SEND_FAILED, "sending on the bus failed", "frames"),
     FaultRow(Fault.DRIVE_LEFT_OPERATION, "drive left OPERATION ENABLED on its own", "statusword"),
     FaultRow(Fault.NON_FINITE, "a controller value is not finite (torque sent: 0)", "quantity"),
+    FaultRow(
+        Fault.TORQUE_HELD,
+        "torque held without fresh readings too often",
+        "cycles",
+        "limits.held_cycles_max (in a row) / held_in_window_max",
+    ),
 )
 # what a non_finite fault's value names (output.non_finite, stages.torque_output)
 NON_FINITE_NAMES = ("", "u", "z1", "z2", "f_hat", "w_norm")

@@ -10,6 +10,7 @@ by SDO, like a person with any CANopen tool would.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -27,7 +28,13 @@ import pytest
 from canopen.objectdictionary import import_od
 
 from kneectl.bus.spec import BusSpec
-from kneectl.config import BENCH_PROFILE, edited_yaml, profile_changes
+from kneectl.config import (
+    BENCH_PROFILE,
+    LOST_DETECTION_MAX_S,
+    edited_yaml,
+    most_lost_cycles,
+    profile_changes,
+)
 from kneectl.daemon.cli import daemon_argv
 from kneectl.daemon.client import Client, DaemonUnavailableError
 from tests.busutil import (
@@ -88,6 +95,55 @@ def tolerant(timing: dict[str, Any]) -> dict[str, Any]:
     return {key: max(value, bench[key]) if key in bench else value for key, value in timing.items()}
 
 
+# heartbeat periods at a slow test period: no longer than this, so that the bench profile's
+# heartbeat_lost_periods still fit the envelope's 200 ms (as many as fit)
+SLOW_HEARTBEAT_MS = 50
+
+
+def within_envelope(edits: dict[str, Any], period_s: float) -> dict[str, Any]:
+    """The bench profile's tolerances at ``period_s`` tightened to fit the safety envelope
+    (kneectl/config.py: every lost detection ≤ 200 ms): at 1 ms nothing changes; at the
+    vcan stages' 5 or 50 ms, the counts are what 200 ms allows. Never looser than asked."""
+    bench = profile_changes(BENCH_PROFILE)
+    most = most_lost_cycles(period_s)
+    out = dict(edits)
+    for key in ("pdo_missing_cycles", "overruns_in_row", "window_cycles"):
+        out[f"limits.{key}"] = min(bench[f"limits.{key}"], most)
+    out["limits.held_cycles_max"] = min(bench["limits.held_cycles_max"], most - 1)
+    window = out["limits.window_cycles"]
+    for key in ("pdo_missing_in_window_max", "held_in_window_max",
+                "encoder_disagreement_in_window_max"):
+        out[f"limits.{key}"] = min(bench[f"limits.{key}"], window - 1)
+    for key in ("daemon.drive_heartbeat_ms", "daemon.sensor_heartbeat_ms",
+                "bus.heartbeat_period_ms"):
+        out[key] = min(out[key], max(10, SLOW_HEARTBEAT_MS))
+    heartbeat_ms = max(out["daemon.drive_heartbeat_ms"], out["daemon.sensor_heartbeat_ms"])
+    out["limits.heartbeat_lost_periods"] = min(
+        bench["limits.heartbeat_lost_periods"],
+        math.floor(LOST_DETECTION_MAX_S * 1000 / heartbeat_ms),
+    )
+    out["daemon.drive_heartbeat_consumer_ms"] = min(
+        out["daemon.drive_heartbeat_consumer_ms"], round(LOST_DETECTION_MAX_S * 1000)
+    )
+    return out
+
+
+def loosest_lost_detections(period_s: float, heartbeat_ms: int = 10) -> dict[str, Any]:
+    """Every lost detection at the most the safety envelope allows (200 ms) at this period:
+    for runs whose subject is not this machine's stalls (the soak, tools/starve_sim.py)."""
+    most = most_lost_cycles(period_s)
+    window = min(62, most)
+    return {
+        "limits.pdo_missing_cycles": most,
+        "limits.overruns_in_row": most,
+        "limits.held_cycles_max": most - 1,
+        "limits.window_cycles": window,
+        "limits.pdo_missing_in_window_max": window - 1,
+        "limits.held_in_window_max": window - 1,
+        "limits.heartbeat_lost_periods": math.floor(LOST_DETECTION_MAX_S * 1000 / heartbeat_ms),
+    }
+
+
 def daemon_config(tmp_path: Path, edits: dict[str, Any] | None = None) -> Path:
     """The bench profile (etc/kneectl-bench.yaml: etc/kneectl.yaml tolerant of this machine's
     stalls) at the test period (timeouts scaled with it), with ``edits`` on top; its path."""
@@ -111,7 +167,7 @@ def daemon_config(tmp_path: Path, edits: dict[str, Any] | None = None) -> Path:
         timing["daemon.realtime_priority"] = 0
     out = tmp_path / "kneectl.yaml"
     out.write_text(
-        edited_yaml(BENCH_PROFILE, {**tolerant(timing), **(edits or {})})
+        edited_yaml(BENCH_PROFILE, {**within_envelope(tolerant(timing), period), **(edits or {})})
     )
     return out
 

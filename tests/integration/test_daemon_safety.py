@@ -27,7 +27,7 @@ from typing import Any
 import pytest
 
 from kneectl.bus import cia402 as C
-from kneectl.config import load_config
+from kneectl.config import load_config, most_lost_cycles
 from tests.busutil import SimProcess, sync_period_s
 from tests.integration.daemon_util import (
     DRIVE_RPDO1,
@@ -204,7 +204,8 @@ EXOSKELETON_HEARTBEAT_LIMIT = {
     "limits.heartbeat_lost_periods": SHIPPED.limits.heartbeat_lost_periods
 }
 # a stall of this machine is not what these tests are about (as in the soak, tools/soak.py)
-OVERRUNS_DO_NOT_END_THE_RUN = {"limits.overruns_in_row": 1000}
+# (the most the safety envelope allows: 200 ms of overruns in a row)
+OVERRUNS_DO_NOT_END_THE_RUN = {"limits.overruns_in_row": most_lost_cycles(sync_period_s())}
 
 
 @needs_fast_loop
@@ -449,7 +450,14 @@ NMT_ENTER_PRE_OPERATIONAL, NMT_START, NMT_PRE_OPERATIONAL_STATE = 0x80, 0x01, 0x
 
 # A node sent to PRE-OPERATIONAL stops its PDOs at once but tells its state only with its
 # next heartbeat (10 ms): with PDO missing at 25 cycles the margin would be a VM stall.
-NMT_BEFORE_PDO_MISSING = {"limits.pdo_missing_cycles": 100}
+# (and the sensor's missing angle holds the torque: the held rules get the same margin)
+_MOST = most_lost_cycles(sync_period_s())
+NMT_BEFORE_PDO_MISSING = {
+    "limits.pdo_missing_cycles": min(100, _MOST),
+    "limits.held_cycles_max": min(100, _MOST) - 1,
+    "limits.pdo_missing_in_window_max": min(62, _MOST) - 1,
+    "limits.held_in_window_max": min(62, _MOST) - 1,
+}
 
 
 def _nmt(rig: Rig, command: int, node: int) -> None:

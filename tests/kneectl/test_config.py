@@ -308,3 +308,104 @@ def test_the_bit_rate_is_the_one_the_interface_is_set_to() -> None:
     assert rate is not None
     bits = int(rate.group(1)) * {"": 1, "k": 1000, "M": 1_000_000}[rate.group(2)]
     assert load_config(SOURCE_TREE_CONFIG).bus.bitrate == bits
+
+
+# --- the safety envelope (BRIEF §4) ------------------------------------------------------------
+
+
+def _edited_many(edits: dict[str, Any]) -> str:
+    return edited_yaml(SOURCE_TREE_CONFIG, edits)
+
+
+@pytest.mark.parametrize(
+    ("edits", "key", "bound"),
+    [
+        # the angle limits within the mechanical stops (the sensor wraps at ±180°)
+        ({"limits.angle_min_deg": -90.0}, "limits.angle_min_deg", "envelope's -10"),
+        ({"limits.angle_max_deg": 200.0}, "limits.angle_max_deg", "envelope's 120"),
+        ({"limits.velocity_max_dps": 1e6}, "limits.velocity_max_dps", "envelope's 250"),
+        # 0x6076 × 0x6072 would allow this one: the compiled-in ceiling does not
+        (
+            {"limits.torque_max_nm": 65.0, "drive.max_torque_permille": 4000},
+            "limits.torque_max_nm",
+            "envelope's 60",
+        ),
+        ({"limits.torque_max_nm": 600.0}, "limits.torque_max_nm", "exceeds what the drive"),
+        ({"limits.tracking_error_deg": 1e6}, "limits.tracking_error_deg", "envelope's 20"),
+        ({"limits.encoder_disagreement_deg": 90.0}, "limits.encoder_disagreement_deg", "10"),
+        ({"trajectory.gait.limit_fraction": 1.0}, "trajectory.gait.limit_fraction", "0.8"),
+        (
+            {"daemon.drive_heartbeat_consumer_ms": 65535},
+            "daemon.drive_heartbeat_consumer_ms",
+            "envelope's 200",
+        ),
+        # every "lost" detection ≤ 200 ms: PDO missing, held, the window, disagreement,
+        # overruns (× the period), heartbeat lost (× its period)
+        ({"limits.pdo_missing_cycles": 1_000_000}, "limits.pdo_missing_cycles", "200 ms"),
+        ({"limits.pdo_missing_cycles": 201}, "limits.pdo_missing_cycles", "200 cycles"),
+        ({"limits.held_cycles_max": 200}, "limits.held_cycles_max", "201 ms"),
+        (
+            {"limits.encoder_disagreement_cycles": 100_000},
+            "limits.encoder_disagreement_cycles",
+            "200 ms",
+        ),
+        ({"limits.overruns_in_row": 1000}, "limits.overruns_in_row", "1000 ms"),
+        ({"limits.heartbeat_lost_periods": 21}, "limits.heartbeat_lost_periods", "210 ms"),
+        (
+            {"daemon.drive_heartbeat_ms": 100, "limits.heartbeat_lost_periods": 3},
+            "limits.heartbeat_lost_periods",
+            "300 ms",
+        ),
+        (
+            {"loop.period_s": 0.005, "daemon.rx_window_s": 0.004, "controller.tau2_s": 0.01},
+            "limits.window_cycles",
+            "250 ms",
+        ),
+        # a quick stop with a ramp: 0 lets the leg fall
+        ({"daemon.quick_stop_option_code": 0}, "daemon.quick_stop_option_code", "ramp"),
+        ({"daemon.quick_stop_option_code": 3}, "daemon.quick_stop_option_code", "ramp"),
+        # the gait inside the soft limits
+        ({"trajectory.gait.max_angle_deg": 62.0}, "trajectory.gait.min_angle_deg", "soft limits"),
+        ({"trajectory.gait.min_angle_deg": -2.0}, "trajectory.gait.min_angle_deg", "soft limits"),
+    ],
+)
+def test_a_config_outside_the_safety_envelope_is_refused_naming_key_and_bound(
+    edits: dict[str, Any], key: str, bound: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(_edited_many(edits))
+    assert info.value.key_path == key, str(info.value)
+    assert bound in str(info.value), str(info.value)
+
+
+@pytest.mark.parametrize("code", [1, 2, 5, 6])
+def test_every_quick_stop_with_a_ramp_is_accepted(code: int) -> None:
+    assert parse_config(edited("daemon.quick_stop_option_code", code)).daemon
+
+
+def test_the_shipped_config_and_the_bench_profile_are_inside_the_envelope() -> None:
+    """The bench profile's tolerances were sized for 200 ms (etc/kneectl-bench.yaml)."""
+    from kneectl.config import LOST_DETECTION_MAX_S, check_envelope, lost_detections_s
+
+    for cfg in (load_config(SOURCE_TREE_CONFIG), load_config(BENCH_PROFILE)):
+        check_envelope(cfg)
+        assert all(s <= LOST_DETECTION_MAX_S for _key, s in lost_detections_s(cfg))
+    bench = dict(lost_detections_s(load_config(BENCH_PROFILE)))
+    assert bench["limits.overruns_in_row"] == pytest.approx(0.150)
+    assert bench["limits.heartbeat_lost_periods"] == pytest.approx(0.100)
+
+
+def test_the_gaits_fit_spans_exactly_its_configured_range() -> None:
+    """What the config's gait-range check relies on (kneectl/control/trajectory.py)."""
+    import math
+
+    import numpy as np
+
+    from kneectl.control import trajectory as tr
+
+    gait = load_config().trajectory.gait
+    traj = tr.new_trajectory()
+    tr.set_gait(traj, tr.gait_shape(gait), 0.0, 1.0)
+    angles = np.degrees(tr.sample(traj, np.arange(4000) / 4000)[:, 0])
+    assert math.isclose(angles.min(), gait.min_angle_deg, abs_tol=1e-3)
+    assert math.isclose(angles.max(), gait.max_angle_deg, abs_tol=1e-3)

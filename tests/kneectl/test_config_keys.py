@@ -314,8 +314,9 @@ CHANGED: dict[str, Any] = {
     "trajectory.gait.min_angle_deg": 2.0,
     "trajectory.jog.default_speed_dps": 25.0,
     "limits.angle_min_deg": -4.0,
-    "limits.soft_angle_min_deg": 1.0,
-    "limits.soft_angle_max_deg": 55.0,
+    "limits.soft_angle_min_deg": -1.0,  # the gait's range (0-60°) must stay inside them
+    "limits.soft_angle_max_deg": 62.0,
+    "trajectory.gait.max_angle_deg": 58.0,
     "limits.torque_max_nm": 40.0,
     "bus.drive_node_id": 3,
     "bus.master_node_id": 0x7E,
@@ -327,6 +328,7 @@ CHANGED: dict[str, Any] = {
     "controller.rbf.angle_centres_deg.start": -5.0,
     "controller.rbf.velocity_centres_dps.start": -150.0,
     "daemon.quick_stop_option_code": 6,
+    "trajectory.gait.limit_fraction": 0.7,  # the envelope's most is 0.8, the shipped value
     "drive.motor_rated_torque_nm": 0.5,
 }
 # the shipped value is not what a probe can see change from (a 5 s wait; a stale-enough age)

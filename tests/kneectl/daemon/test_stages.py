@@ -727,7 +727,7 @@ def test_a_nan_in_the_controllers_state_sends_0_and_faults_in_the_same_cycle(rig
     permille = stages.run_stages(rig.p, rig.mb, rig.records, rig.ctl, now, 0.011, rig.events)
     assert permille == 0 and rig.o["permille"] == 0
     assert rig.c["state"] == State.FAULT and rig.c["fault_code"] == Fault.NON_FINITE
-    assert rig.c["fault_value"] == 4  # f̂ (the weights' sum) the first not finite
+    assert rig.c["fault_value"] == 1  # u (from f̂, the weights' sum: NaN too) the first named
     (event,) = rig.event_rows(Event.FAULT)
     assert event["a"] == Fault.NON_FINITE
     # the next cycle: quick stop, torque off, and 0 still
