@@ -68,6 +68,10 @@ limits:                         # BRIEF §4
   pdo_missing_in_window_max: 10 # more than 10 cycles without a drive (or sensor) PDO,
   encoder_disagreement_in_window_max: 5  # more than 5 disagreeing pairs,
   held_in_window_max: 10        # or more than 10 held torque cycles fault
+  torque_following_band_nm: 5.0 # 0x6077 this far off the torque sent two periods before,
+  torque_following_cycles: 5    # 5 SYNCs in a row: the drive does not do what it is told
+  torque_reversal_fraction: 0.5 # a reversal: the torque from beyond +30 N·m to beyond -30;
+  torque_reversals_in_window_max: 4  # more than 4 in window_cycles: an oscillation (≥ 40 Hz)
 
 loop:
   period_s: 0.001

@@ -46,6 +46,8 @@ from firmware_sim.layout import (
     O_STATUSWORD,
     O_TARGET_TORQUE,
     O_TORQUE,
+    O_TORQUE_IGNORED,
+    O_TORQUE_LAG_SYNCS,
     O_UNDER_VOLTAGE,
     O_VELOCITY,
     SimArrays,
@@ -247,8 +249,13 @@ def control(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     limited = False
     if out == cia402.OUT_COMMAND:
         target = 0 if d.sync_lost else int(obj[DRIVE, O_TARGET_TORQUE])
+        if obj[DRIVE, O_TORQUE_IGNORED]:  # injected: a drive that does not do as it is told
+            target = d.torque_permille
         permille = int(clamp(target, -limit, limit))
         limited = permille != target
+        lag = int(obj[DRIVE, O_TORQUE_LAG_SYNCS])
+        if lag > 0:  # injected: a first-order lag of lag SYNCs (or idle ticks)
+            permille = d.torque_permille + int((permille - d.torque_permille) / lag)
     elif out == cia402.OUT_QUICK_STOP:
         option = int(obj[DRIVE, O_QUICK_STOP_OPTION])
         decel = (

@@ -33,6 +33,8 @@ SUB_SENSOR_STUCK = 9
 SUB_SENSOR_JUMP_DEG = 10
 SUB_DROP_EVERY_SYNCS = 11
 SUB_SENSOR_JUMP_EVERY_SYNCS = 12
+SUB_TORQUE_LAG_SYNCS = 13
+SUB_TORQUE_IGNORED = 14
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,6 +71,10 @@ FAULTS: tuple[FaultSpec, ...] = (
               "1: supply under-voltage (EMCY 0x3220); fault reset fails until 0"),
     FaultSpec("drive.disturbance_nm", "drive", SUB_DISTURBANCE_NM, float,
               "external torque on the joint, N·m (REAL32), held until changed"),
+    FaultSpec("drive.torque_lag_syncs", "drive", SUB_TORQUE_LAG_SYNCS, int,
+              "N: the torque follows the target with a time constant of N SYNCs; 0: at once"),
+    FaultSpec("drive.torque_ignored", "drive", SUB_TORQUE_IGNORED, int,
+              "1: the target torque is ignored, the torque stays as it was"),
     FaultSpec("sensor.stuck", "sensor", SUB_SENSOR_STUCK, int,
               "1: the position value freezes at its current value"),
     FaultSpec("sensor.jump_deg", "sensor", SUB_SENSOR_JUMP_DEG, float,

@@ -250,12 +250,21 @@ class LimitsConfig:
     pdo_missing_in_window_max: int = required(ge(0))
     encoder_disagreement_in_window_max: int = required(ge(0))
     held_in_window_max: int = required(ge(0))
+    # 0x6077 against the torque sent two periods before: off by more than the band this many
+    # SYNCs in a row faults
+    torque_following_band_nm: float = required(gt(0))
+    torque_following_cycles: int = required(ge(1))
+    # a reversal: the torque from beyond +fraction × torque_max_nm to beyond −(it) or back;
+    # more than the max in the last window_cycles faults
+    torque_reversal_fraction: float = required(between(0.1, 1.0))
+    torque_reversals_in_window_max: int = required(ge(1))
 
     def _check(self, path: str) -> None:
         for key in (
             "pdo_missing_in_window_max",
             "encoder_disagreement_in_window_max",
             "held_in_window_max",
+            "torque_reversals_in_window_max",
         ):
             if getattr(self, key) >= self.window_cycles:
                 raise ConfigError(
@@ -592,6 +601,12 @@ ENVELOPE: tuple[Bound, ...] = (
         "a sensor 10° off is a broken sensor; more would let the controller follow it",
     ),
     Bound(
+        "limits.torque_following_band_nm",
+        None,
+        10.0,
+        "a sixth of the torque ceiling: a drive further off than that is not following",
+    ),
+    Bound(
         "trajectory.gait.limit_fraction",
         None,
         0.8,
@@ -622,6 +637,7 @@ def lost_detections_s(cfg: Config) -> tuple[tuple[str, float], ...]:
         ("limits.window_cycles", lim.window_cycles * period_s),
         ("limits.encoder_disagreement_cycles", lim.encoder_disagreement_cycles * period_s),
         ("limits.overruns_in_row", lim.overruns_in_row * period_s),
+        ("limits.torque_following_cycles", lim.torque_following_cycles * period_s),
         ("limits.heartbeat_lost_periods", lim.heartbeat_lost_periods * heartbeat_s),
     )
 

@@ -104,6 +104,10 @@ def loop_parameters(cfg: Config, wire: int, fd: int, addr_len: int) -> np.ndarra
     p["disagreement_in_window_max"] = lim.encoder_disagreement_in_window_max
     p["held_cycles_max"] = lim.held_cycles_max
     p["held_in_window_max"] = lim.held_in_window_max
+    p["following_band_nm"] = lim.torque_following_band_nm
+    p["following_cycles"] = lim.torque_following_cycles
+    p["reversal_nm"] = lim.torque_reversal_fraction * lim.torque_max_nm
+    p["reversals_in_window_max"] = lim.torque_reversals_in_window_max
     p["tracking_error_rad"] = math.radians(lim.tracking_error_deg)
     p["overruns_in_row"] = lim.overruns_in_row
     p["state_timeout_cycles"] = max(1, round(dm.state_timeout_s / period_s))

@@ -226,6 +226,10 @@ PARAMS_FIELDS = (
     Field("disagreement_in_window_max", I8),
     Field("held_cycles_max", I8),  # torque cycles held in a row allowed
     Field("held_in_window_max", I8),
+    Field("following_band_nm", F8),  # |0x6077 - the torque sent two periods before| allowed
+    Field("following_cycles", I8),  # that many in a row outside the band fault
+    Field("reversal_nm", F8),  # a torque reversal: from above this to below minus it
+    Field("reversals_in_window_max", I8),  # more than these in window_cycles fault
     Field("tracking_error_rad", F8),
     Field("overruns_in_row", I8),
     Field("state_timeout_cycles", I8),  # the drive must follow a 402 command within these
@@ -295,6 +299,9 @@ MEASUREMENT_FIELDS = (  # written by stages.measure (and the reset command)
     Field("held_run", I8),
     Field("held_history", I8),
     Field("held_in_window", I8),
+    # torque following: 0x6077 of this SYNC against the torque sent two periods before
+    Field("following_error_nm", F8),
+    Field("following_run", I8),  # cycles in a row outside the band
     Field("encoder_referenced", B1),  # the encoder's offset is set from the sensor
     Field("encoder_offset_rad", F8),
     Field("seen_operational", I8),  # bit 0 drive, bit 1 sensor: heartbeat said OPERATIONAL
@@ -344,6 +351,12 @@ OUTPUT_FIELDS = (  # stages.drive_state_machine, control, torque_output
     # 0, or the first of u, z1, z2, f̂, ‖Ŵ‖ (1-5: stages.NON_FINITE_NAMES) not finite this
     # cycle: the torque sent is then 0 and the fault non_finite is latched
     Field("non_finite", I8),
+    Field("permille_before", I8),  # what RPDO1 carried the cycle before (stages.torque_output)
+    # the oscillation watch: the sign of the last torque beyond ±reversal_nm, and the
+    # reversals (a sign change between two such torques) in the window
+    Field("large_sign", I8),
+    Field("reversal_history", I8),
+    Field("reversals_in_window", I8),
 )
 
 TIMING_FIELDS = (  # the schedule (loop.run_loop)

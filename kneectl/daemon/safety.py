@@ -73,6 +73,8 @@ class Fault(IntEnum):
     DRIVE_LEFT_OPERATION = 17
     NON_FINITE = 18
     TORQUE_HELD = 19
+    TORQUE_FOLLOWING = 20
+    TORQUE_OSCILLATION = 21
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,6 +154,18 @@ FAULT_TABLE = (
         "cycles",
         "limits.held_cycles_max (in a row) / held_in_window_max",
     ),
+    FaultRow(
+        Fault.TORQUE_FOLLOWING,
+        "the drive's torque does not follow the command (0x6077)",
+        "N·m off",
+        "limits.torque_following_band_nm",
+    ),
+    FaultRow(
+        Fault.TORQUE_OSCILLATION,
+        "the torque oscillates (full-scale reversals)",
+        "reversals in the window",
+        "limits.torque_reversals_in_window_max",
+    ),
 )
 # what a non_finite fault's value names (output.non_finite, stages.torque_output)
 NON_FINITE_NAMES = ("", "u", "z1", "z2", "f_hat", "w_norm")
@@ -217,6 +231,8 @@ class Check(IntEnum):
     STATE_TIMEOUT = 18
     NON_FINITE = 19
     HELD = 20
+    TORQUE_FOLLOWING = 21
+    OSCILLATION = 22
 
 
 @dataclass(frozen=True, slots=True)
@@ -310,6 +326,20 @@ CHECKS = (
         TORQUE_STATES,
         "this cycle's torque held: more than held_cycles_max in a row, or more than "
         "held_in_window_max of the last window_cycles",
+    ),
+    CheckRow(
+        Check.TORQUE_FOLLOWING,
+        Fault.TORQUE_FOLLOWING,
+        TORQUE_STATES,
+        "this SYNC's 0x6077 off the torque sent two periods before by more than the band, "
+        "torque_following_cycles in a row",
+    ),
+    CheckRow(
+        Check.OSCILLATION,
+        Fault.TORQUE_OSCILLATION,
+        TORQUE_STATES,
+        "more than torque_reversals_in_window_max sign changes between torques beyond "
+        "±torque_reversal_fraction × torque_max_nm in the last window_cycles",
     ),
     CheckRow(
         Check.TRACKING,
@@ -463,6 +493,12 @@ def evaluate_checks(  # pragma: no cover - jitted
         m.held_in_window,
         p.held_in_window_max,
     )
+    off = m.following_error_nm
+    follows = m.following_run >= p.following_cycles
+    _put(rows, Check.TORQUE_FOLLOWING, follows, off, p.following_band_nm, 0)
+    reversals = o.reversals_in_window
+    most = p.reversals_in_window_max
+    _put(rows, Check.OSCILLATION, reversals > most, reversals, most, 0)
     error = abs(o.z1_rad)
     most = math.degrees(p.tracking_error_rad)
     _put(rows, Check.TRACKING, error > p.tracking_error_rad, math.degrees(error), most, 0)

@@ -96,6 +96,7 @@ __all__ = [
     "control",
     "count_cycle",
     "drive_state_machine",
+    "follow_torque",
     "latch_fault",
     "measure",
     "publish",
@@ -340,6 +341,22 @@ def measure(p: Record, rx: Record, m: Record, state: int) -> None:  # pragma: no
         m.seen_operational |= 1
     if rx.sensor_nmt == NmtState.OPERATIONAL:
         m.seen_operational |= 2
+
+
+@njit(cache=True, nogil=True)
+def follow_torque(p: Record, m: Record, o: Record, state: int) -> None:  # pragma: no cover
+    """Does the drive do what it is told? This SYNC's 0x6077 against the torque RPDO1 carried
+    two periods before (sent after SYNC k-2, applied at SYNC k-1, reported at SYNC k:
+    firmware_sim/cycle.py's order, and the EPOS4's), in torque states, on a fresh TPDO1."""
+    if (TORQUE_STATE_MASK >> state) & 1 == 0:
+        m.following_run = 0
+        m.following_error_nm = 0.0
+        return
+    if (m.got & GOT_TPDO1) == 0:
+        return  # no verdict without this SYNC's reading; the run goes on
+    off = abs(m.torque_actual_nm - o.permille_before * p.nm_per_permille)
+    m.following_error_nm = off
+    m.following_run = m.following_run + 1 if off > p.following_band_nm else 0
 
 
 # --- 3. commands ----------------------------------------------------------------------------
@@ -590,6 +607,9 @@ def drive_state_machine(  # pragma: no cover - jitted
             next_state = State.STOPPED
     elif state == State.ENABLING and next_state == State.ENABLED:
         hold_here(m.angle_rad, mo, ctl)
+        # the torque watchers start afresh with the torque
+        o.large_sign = o.reversal_history = o.reversals_in_window = 0
+        m.following_run = 0
     o.controlword = controlword
     o.torque_on = bool((TORQUE_STATE_MASK >> state) & 1)
     if next_state >= 0:
@@ -715,8 +735,18 @@ def torque_output(p: Record, o: Record, out: np.ndarray) -> int:  # pragma: no c
         x = o.u_nm / p.nm_per_permille
         x = top if x > top else (-top if x < -top else x)
         permille = round(x)
+    o.permille_before = o.permille
     o.permille = permille
-    o.torque_nm = permille * p.nm_per_permille
+    o.torque_nm = torque_nm = permille * p.nm_per_permille
+    # the oscillation watch: a sign change between two torques beyond ±reversal_nm
+    reversed_now = False
+    if abs(torque_nm) > p.reversal_nm:
+        sign = 1 if torque_nm > 0 else -1
+        reversed_now = o.large_sign != 0 and sign != o.large_sign
+        o.large_sign = sign
+    o.reversal_history, o.reversals_in_window = slide(
+        o.reversal_history, o.reversals_in_window, reversed_now, p.window_cycles
+    )
     return permille
 
 
@@ -741,6 +771,7 @@ def run_stages(  # pragma: no cover - jitted
     mo = records.motion[0]
     o = records.output[0]
     measure(p, rx, m, c.state)
+    follow_torque(p, m, o, c.state)
     take_command(p, mb, c, m, rx, mo, ctl, now_ns, t_s, events)
     check = check_faults(p, rx, m, c, o, now_ns, records.checks)
     if check >= 0:

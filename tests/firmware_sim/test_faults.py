@@ -174,6 +174,22 @@ def test_over_current(firmware_sim: SimProcess, bus_spec: BusSpec, sync_period: 
         assert m.drive.sdo[0x603F].raw == 0
 
 
+def test_torque_that_lags_or_ignores_the_command(firmware_sim: SimProcess, bus_spec: BusSpec,
+                                                 sync_period: float) -> None:
+    with Master(bus_spec, sync_period) as m:
+        m.enable()
+        m.drive.sdo[FI][13].raw = 4  # a lag of 4 SYNCs: a quarter of the way each SYNC
+        torques = [c.i16(DRIVE_TPDO1, 6) for c in m.run(6, rpdo1(0x0F, 400))]
+        assert torques[1] < torques[2] < torques[-1] < 400, torques
+        m.drive.sdo[FI][13].raw = 0
+        assert m.run(3, rpdo1(0x0F, 400))[-1].i16(DRIVE_TPDO1, 6) == 400
+        m.drive.sdo[FI][14].raw = 1  # ignored: the torque stays where it was
+        assert {c.i16(DRIVE_TPDO1, 6) for c in m.run(4, rpdo1(0x0F, -300))} == {400}
+        m.drive.sdo[FI][14].raw = 0
+        assert m.run(3, rpdo1(0x0F, -300))[-1].i16(DRIVE_TPDO1, 6) == -300
+        m.run(2, rpdo1(0x00))
+
+
 def test_under_voltage_persists_until_the_supply_is_back(
     firmware_sim: SimProcess, bus_spec: BusSpec, sync_period: float
 ) -> None:

@@ -49,7 +49,7 @@ SENSOR_TPDO1 = 0x182
 # firmware_sim's 0x5F00 sub-indices (firmware_sim/faults.py, docs/firmware_sim.md)
 SILENT, HEARTBEAT_SILENT, DROP_TPDOS, DELAY_US, MALFORMED = 1, 2, 3, 4, 5
 OVER_CURRENT, UNDER_VOLTAGE, DISTURBANCE_NM, SENSOR_STUCK, SENSOR_JUMP_DEG = 6, 7, 8, 9, 10
-DROP_EVERY, SENSOR_JUMP_EVERY = 11, 12
+DROP_EVERY, SENSOR_JUMP_EVERY, TORQUE_LAG_SYNCS, TORQUE_IGNORED = 11, 12, 13, 14
 
 SAFE_DRIVE_STATES = (C.QUICK_STOP_ACTIVE, C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON)
 TORQUE_FREE_STATES = (C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON, C.NOT_READY)
@@ -403,6 +403,50 @@ def test_disagreement_every_other_cycle_faults_within_the_window(rig: Rig) -> No
     assert detection <= 2 * (n + 1) + 1, detection
     rig.watch.inject(SENSOR, SENSOR_JUMP_EVERY, 0)
     rig.clear_and_reset(SENSOR, SENSOR_JUMP_DEG, 0.0)
+
+
+@needs_fast_loop
+@pytest.mark.parametrize(("sub", "value"), [(TORQUE_IGNORED, 1), (TORQUE_LAG_SYNCS, 200)])
+def test_a_drive_whose_torque_does_not_follow_faults(rig: Rig, sub: int, value: int) -> None:
+    """0x6077 against the torque sent two periods before: a drive that ignores the target
+    torque (or lags it by 200 SYNCs) while a jog asks for more and more of it."""
+    lim = SHIPPED.limits
+    rig.enable()
+    rig.watch.inject(DRIVE, sub, value)
+    rig.mark = rig.watch.mark()
+    assert rig.daemon.command("jog", target_deg=40.0, speed_dps=60.0)["ok"]
+    rig.injected_s = None
+    status = rig.daemon.wait_for(lambda s: s["state"] == "FAULT", 5.0, "FAULT")
+    fault = status["fault"]
+    assert fault["reason"] == "torque_following", fault
+    assert fault["value"] > lim.torque_following_band_nm
+    assert fault["limit_value"] == pytest.approx(lim.torque_following_band_nm)
+    rig.figures["_status"] = fault
+    assert rig.safe_state_syncs() <= 3
+    rig.clear_and_reset(DRIVE, sub, 0)
+
+
+# the limit cycle of a controller with too much gain and no slew limit (in simulation it
+# chatters between ±60 N·m: tests/kneectl/daemon/test_stages.py)
+HIGH_GAIN = {"controller.c2_nms_per_rad": 3000.0, "controller.torque_slew_nm_per_ms": 120.0}
+
+
+@needs_fast_loop
+@pytest.mark.daemon_edits(HIGH_GAIN)
+def test_a_torque_that_oscillates_faults(rig: Rig) -> None:
+    assert rig.daemon.command("enable")["ok"]
+    rig.mark = rig.watch.mark()
+    status = rig.daemon.wait_for(
+        lambda s: s["state"] == "FAULT" or s["state"] == "ENABLED", 5.0, "ENABLED or FAULT"
+    )
+    if status["state"] == "ENABLED":  # holding still can be quiet: a jog excites it
+        assert rig.daemon.command("jog", target_deg=30.0, speed_dps=60.0)["ok"]
+        status = rig.daemon.wait_for(lambda s: s["state"] == "FAULT", 5.0, "FAULT")
+    fault = status["fault"]
+    assert fault["reason"] == "torque_oscillation", fault
+    assert fault["value"] > SHIPPED.limits.torque_reversals_in_window_max
+    rig.figures["_status"] = fault
+    assert rig.safe_state_syncs() <= 3
 
 
 @pytest.mark.daemon_edits(EXOSKELETON_PDO_LIMIT)

@@ -92,6 +92,11 @@ def _held(rig: Rig) -> None:
     rig.m["held_run"] = rig.p["held_cycles_max"] + 1
 
 
+def _following(rig: Rig) -> None:
+    rig.m["following_run"] = rig.p["following_cycles"]
+    rig.m["following_error_nm"] = 7.0
+
+
 # a reading that trips each check (and writes no field another one writes differently)
 TRIP: dict[Check, Callable[[Rig], None]] = {
     Check.NON_FINITE: lambda r: r.o.__setitem__("non_finite", 3),  # z2
@@ -113,6 +118,10 @@ TRIP: dict[Check, Callable[[Rig], None]] = {
     Check.DISAGREEMENT: lambda r: r.m.__setitem__("confirmed_disagreement_rad", math.radians(4)),
     Check.TRACKING: lambda r: None,  # z1, see z1_of
     Check.HELD: lambda r: _held(r),
+    Check.TORQUE_FOLLOWING: lambda r: _following(r),
+    Check.OSCILLATION: lambda r: r.o.__setitem__(
+        "reversals_in_window", r.p["reversals_in_window_max"] + 1
+    ),
     Check.DRIVE_LEFT_OPERATION: _left_operation,
     Check.NO_DRIVE_PDO_YET: lambda r: _late(r, never=GOT_TPDO1),
     Check.NO_SENSOR_PDO_YET: lambda r: _late(r, never=GOT_SENSOR),
@@ -151,6 +160,8 @@ def expected(rig: Rig, check: Check) -> tuple[float, float, int]:
         Check.DISAGREEMENT: (4.0, math.degrees(p["disagreement_rad"]), 0),
         Check.TRACKING: (11.0, math.degrees(p["tracking_error_rad"]), 0),
         Check.HELD: (p["held_cycles_max"] + 1, p["held_cycles_max"], 0),
+        Check.TORQUE_FOLLOWING: (7.0, p["following_band_nm"], 0),
+        Check.OSCILLATION: (p["reversals_in_window_max"] + 1, p["reversals_in_window_max"], 0),
         Check.DRIVE_LEFT_OPERATION: (int(m["statusword"]), nan, int(rx["last_emcy"])),
         Check.NO_DRIVE_PDO_YET: (int(c["state_cycles"]), timeout_cycles(rig), 0),
         Check.NO_SENSOR_PDO_YET: (int(c["state_cycles"]), timeout_cycles(rig), 0),
@@ -239,7 +250,13 @@ def test_healthy_readings_trip_nothing_in_any_state(cfg: Config) -> None:
 PAIRS = list(itertools.combinations(ORDER, 2))  # (upper, lower) in priority order
 EXCLUSIVE = {
     (upper, lower)
-    for upper in (Check.HELD, Check.TRACKING, Check.DRIVE_LEFT_OPERATION)
+    for upper in (
+        Check.HELD,
+        Check.TORQUE_FOLLOWING,
+        Check.OSCILLATION,
+        Check.TRACKING,
+        Check.DRIVE_LEFT_OPERATION,
+    )
     for lower in (Check.NO_DRIVE_PDO_YET, Check.NO_SENSOR_PDO_YET, Check.STATE_TIMEOUT)
 }  # torque states against the states that wait for the drive: never checked in one state
 
@@ -316,6 +333,8 @@ def reference(rig: Rig, z1_rad: float) -> dict[Check, bool]:
         Check.TRACKING: abs(z1_rad) > p["tracking_error_rad"],
         Check.HELD: m["held_run"] > lim.held_cycles_max
         or m["held_in_window"] > lim.held_in_window_max,
+        Check.TORQUE_FOLLOWING: m["following_run"] >= lim.torque_following_cycles,
+        Check.OSCILLATION: rig.o["reversals_in_window"] > lim.torque_reversals_in_window_max,
         Check.DRIVE_LEFT_OPERATION: c["state_cycles"] > 2
         and bool(m["got"] & GOT_TPDO1)
         and cia402.decode_state(int(m["statusword"])) != cia402.OPERATION_ENABLED,
@@ -367,6 +386,9 @@ def readings(draw: Any, cfg: Config) -> dict[str, Any]:
         "held_in_window": draw(windows),
         "encoder_referenced": draw(st.booleans()),
         "encoder_deg": draw(_near(lim.angle_max_deg, 20) | _near(lim.angle_min_deg, 20)),
+        "following_run": draw(st.integers(0, 2 * lim.torque_following_cycles)),
+        "following_error_nm": draw(st.floats(0, 20)),
+        "reversals": draw(st.integers(0, 2 * lim.torque_reversals_in_window_max)),
         "non_finite": draw(st.sampled_from([0, 0, 0, 1, 2, 3, 4, 5])),
         "z1_deg": draw(_near(lim.tracking_error_deg, 5) | _near(-lim.tracking_error_deg, 5)),
     }
@@ -388,6 +410,8 @@ def _apply(rig: Rig, r: dict[str, Any]) -> None:
     m["velocity_rad_s"] = math.radians(r["velocity_dps"])
     m["confirmed_disagreement_rad"] = math.radians(r["apart_deg"])
     rig.o["non_finite"] = r["non_finite"]
+    m["following_run"], m["following_error_nm"] = r["following_run"], r["following_error_nm"]
+    rig.o["reversals_in_window"] = r["reversals"]
     m["drive_missing_in_window"] = r["missing_drive_in_window"]
     m["sensor_missing_in_window"] = r["missing_sensor_in_window"]
     m["held_run"], m["held_in_window"] = r["held_run"], r["held_in_window"]

@@ -879,3 +879,85 @@ def test_the_status_reply_has_the_keys_it_always_had() -> None:
         "saturated_cycles", "held_cycles", "uptime_s", "loop_time_s", "bus", "version",
     }  # fmt: skip
     assert not keys & service_keys
+
+
+# --- the torque watchers: following (0x6077) and oscillation ------------------------------------
+
+
+def test_torque_following_compares_0x6077_with_the_torque_sent_two_periods_before(
+    rig: Rig,
+) -> None:
+    p, m, o = rig.p, rig.m, rig.o
+    per_pm = p["nm_per_permille"]
+    sent = []
+    for k in range(8):  # what RPDO1 carried, cycle by cycle
+        o["u_nm"] = (100 + 50 * k) * per_pm
+        o["torque_on"] = True
+        sent.append(stages.torque_output(p, o, rig.ctl.out))
+        if k >= 1:  # at cycle k + 1, the drive reports what was sent at k - 1
+            m["got"] = GOT_ALL
+            m["torque_actual_nm"] = sent[k - 1] * per_pm
+            stages.follow_torque(p, m, o, int(State.RUNNING))
+            assert m["following_error_nm"] == pytest.approx(0.0, abs=1e-9), k
+    # a drive that ignores the command: off by more than the band, K cycles in a row
+    band, k_cycles = p["following_band_nm"], int(p["following_cycles"])
+    for i in range(k_cycles):
+        m["torque_actual_nm"] = o["permille_before"] * per_pm + band + 1.0
+        stages.follow_torque(p, m, o, int(State.RUNNING))
+        assert m["following_run"] == i + 1
+    m["got"] = GOT_SENSOR  # no TPDO1 this SYNC: no verdict, the run goes on
+    stages.follow_torque(p, m, o, int(State.RUNNING))
+    assert m["following_run"] == k_cycles
+    stages.follow_torque(p, m, o, int(State.READY))  # no torque, nothing to follow
+    assert m["following_run"] == 0
+
+
+def _reversals(rig: Rig, torques_nm: np.ndarray) -> list[int]:
+    counts = []
+    for u in torques_nm:
+        rig.o["u_nm"] = u
+        stages.torque_output(rig.p, rig.o, rig.ctl.out)
+        counts.append(int(rig.o["reversals_in_window"]))
+    return counts
+
+
+def test_full_scale_reversals_are_counted_in_the_window_and_small_ones_not(rig: Rig) -> None:
+    big = 0.9 * rig.cfg.limits.torque_max_nm
+    counts = _reversals(rig, np.array([big, -big] * 10))
+    assert counts[:4] == [0, 1, 2, 3] and max(counts) == 19
+    small = 0.3 * rig.cfg.limits.torque_max_nm  # below the fraction: a gait's, not a swing
+    rig2 = Rig(rig.cfg)
+    assert max(_reversals(rig2, np.array([small, -small] * 10))) == 0
+    # forgotten after the window
+    assert _reversals(rig, np.zeros(int(rig.p["window_cycles"])))[-1] == 0
+
+
+def test_a_high_gain_limit_cycle_trips_the_oscillation_watch_and_the_shipped_gait_not(
+    cfg: Config,
+) -> None:
+    """The controller in closed loop with the leg (kneectl simulate, one period of bus
+    delay): c2 = 3000 N·m·s/rad without the slew limit chatters between ±60 N·m; its torque,
+    sent as the daemon sends it, trips the watch. The shipped gains' gait does not."""
+    from kneectl.config import SOURCE_TREE_CONFIG, edited_yaml, parse_config
+    from kneectl.daemon.safety import Check, evaluate_checks
+    from kneectl.simulate import run_simulation
+
+    high = parse_config(
+        edited_yaml(
+            SOURCE_TREE_CONFIG,
+            {"controller.c2_nms_per_rad": 3000.0, "controller.torque_slew_nm_per_ms": 120.0},
+        )
+    )
+    most = cfg.limits.torque_reversals_in_window_max
+    for config, trips in ((high, True), (cfg, False)):
+        torque = run_simulation(config, cycles=2, speed_kph=1.0, subject="A").column("torque_nm")
+        rig = Rig(cfg)
+        counts = _reversals(rig, torque)
+        assert (max(counts) > most) == trips, max(counts)
+        if trips:  # the cycle after the (N+1)th reversal in the window: its row trips
+            first = next(i for i, n in enumerate(counts) if n > most)
+            rig = Rig(cfg)
+            _reversals(rig, torque[: first + 1])
+            rig.c["state"] = State.RUNNING
+            evaluate_checks(rig.p, rig.rx, rig.m, rig.c, rig.o, 0, rig.records.checks)
+            assert rig.records.checks[Check.OSCILLATION]["tripped"]
