@@ -143,7 +143,9 @@ daemon:                         # kneectl run (docs/daemon.md)
   cpu: -1                       # pin the cycle thread to this CPU; -1: leave it to the kernel
   rx_window_s: 0.0008           # after SYNC, wait this long for the cycle's TPDOs
   state_timeout_s: 0.5          # the drive must follow a CiA 402 command within this
-  stop_duration_s: 0.6          # `stop`: the smooth run-out to a hold
+  stop_duration_s: 0.6          # `stop` (and SIGTERM in a motion): the run-out to a hold
+  standstill_dps: 2.0           # a quick stop takes the torque off below this (or after
+                                # state_timeout_s): the leg is not dropped while it moves
   boot_timeout_s: 5.0
   sdo_timeout_s: 0.5
   drive_heartbeat_ms: 10        # 0x1017 on the drive: lost after limits.heartbeat_lost_periods

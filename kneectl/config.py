@@ -418,6 +418,9 @@ class DaemonConfig:
     rx_window_s: float = required(gt(0))
     state_timeout_s: float = required(gt(0))
     stop_duration_s: float = required(between(0.05, 10.0))
+    # a quick stop (a fault, a shutdown) takes the torque off once the joint is slower than
+    # this, or after state_timeout_s
+    standstill_dps: float = required(gt(0))
     boot_timeout_s: float = required(gt(0))
     sdo_timeout_s: float = required(gt(0))
     drive_heartbeat_ms: int = required(between(1, 65535))  # 0x1017 written to the drive

@@ -112,6 +112,7 @@ def loop_parameters(cfg: Config, wire: int, fd: int, addr_len: int) -> np.ndarra
     p["overruns_in_row"] = lim.overruns_in_row
     p["state_timeout_cycles"] = max(1, round(dm.state_timeout_s / period_s))
     p["stop_duration_s"] = dm.stop_duration_s
+    p["standstill_rad_s"] = math.radians(dm.standstill_dps)
     p["soft_min_rad"] = math.radians(lim.soft_angle_min_deg)
     p["soft_max_rad"] = math.radians(lim.soft_angle_max_deg)
     p["approach_speed_rad_s"] = math.radians(dm.gait_approach_speed_dps)

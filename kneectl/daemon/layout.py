@@ -234,6 +234,7 @@ PARAMS_FIELDS = (
     Field("overruns_in_row", I8),
     Field("state_timeout_cycles", I8),  # the drive must follow a 402 command within these
     Field("stop_duration_s", F8),
+    Field("standstill_rad_s", F8),  # a quick stop's torque goes off below this joint speed
     Field("soft_min_rad", F8),
     Field("soft_max_rad", F8),
     Field("approach_speed_rad_s", F8),  # the jog to a gait's entry angle
@@ -325,6 +326,7 @@ CYCLE_FIELDS = (  # the daemon's state machine (stages.take_command, drive_state
     Field("send_errors", I8),
     Field("saturated_cycles", I8, "saturated_cycles"),
     Field("held_cycles", I8, "held_cycles"),  # torque cycles without this SYNC's readings
+    Field("shutdown_requested", B1),  # SIGTERM: after the motion's smooth stop, shut down
 )
 
 MOTION_FIELDS = (  # stages.take_command and run_motion

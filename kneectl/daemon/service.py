@@ -360,7 +360,9 @@ class Daemon:
         self.notifier.stopping()
         if self.loop is not None and self.loop.running:
             self.loop.command(Command.SHUTDOWN, timeout_s=0.5)
-            if not self.loop.join(1.0 + 2 * self.cfg.daemon.state_timeout_s):
+            # a motion's run-out (stop_duration_s), then the quick stop (state_timeout_s)
+            dm = self.cfg.daemon
+            if not self.loop.join(1.0 + dm.stop_duration_s + 2 * dm.state_timeout_s):
                 self.loop.stop_now()
                 self.loop.join(1.0)
         if self.loop is not None:

@@ -383,6 +383,23 @@ def _move_to(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
+def _smooth_stop(  # pragma: no cover - jitted
+    p: Record, c: Record, mo: Record, ctl: Controller, t_s: float
+) -> None:
+    """The ``stop`` run-out: from the desired angle and speed now to rest within
+    stop_duration_s, at an angle inside the soft limits."""
+    c.state = State.STOPPING
+    mo.kind = Motion.NONE
+    x0 = ctl.out[O_X1D]
+    v0 = ctl.out[O_DX1D]
+    duration = p.stop_duration_s
+    target = min(max(x0 + 0.5 * v0 * duration, p.soft_min_rad), p.soft_max_rad)
+    write_quintic(ctl.traj, t_s, duration, x0, target, v0, ctl.out[O_DDX1D])
+    mo.target_rad = target
+    mo.end_s = t_s + duration
+
+
+@njit(cache=True, nogil=True)
 def take_command(  # pragma: no cover - jitted
     p: Record,
     mb: Record,
@@ -426,15 +443,7 @@ def take_command(  # pragma: no cover - jitted
             c.state = State.RUNNING
             mo.kind = Motion.APPROACH
         elif cmd == Command.STOP:
-            c.state = State.STOPPING
-            mo.kind = Motion.NONE
-            x0 = ctl.out[O_X1D]
-            v0 = ctl.out[O_DX1D]
-            duration = p.stop_duration_s
-            target = min(max(x0 + 0.5 * v0 * duration, p.soft_min_rad), p.soft_max_rad)
-            write_quintic(ctl.traj, t_s, duration, x0, target, v0, ctl.out[O_DDX1D])
-            mo.target_rad = target
-            mo.end_s = t_s + duration
+            _smooth_stop(p, c, mo, ctl, t_s)
         elif cmd == Command.RESET:
             c.state = State.RESETTING
             c.state_cycles = 0
@@ -457,9 +466,14 @@ def take_command(  # pragma: no cover - jitted
             m.held_history = m.held_in_window = m.held_run = 0
             m.encoder_referenced = False
         elif cmd == Command.SHUTDOWN:
-            c.state = State.SHUTTING_DOWN
-            c.state_cycles = 0
-            mo.kind = Motion.NONE
+            # a motion under way comes to its smooth stop first (run_motion then shuts down)
+            c.shutdown_requested = True
+            if c.state == State.RUNNING:
+                _smooth_stop(p, c, mo, ctl, t_s)
+            elif c.state != State.STOPPING:
+                c.state = State.SHUTTING_DOWN
+                c.state_cycles = 0
+                mo.kind = Motion.NONE
     mb.result = result
     compiler_barrier()  # the result before the acknowledgement the caller waits for
     mb.ack_seq = seq
@@ -535,10 +549,17 @@ WALKS: dict[State, Walk] = {
         },
         {cia402.SWITCHED_ON: State.READY},
     ),
-    State.SHUTTING_DOWN: Walk(  # stopped once the drive is out of OPERATION ENABLED
+    State.SHUTTING_DOWN: Walk(  # a quick stop first; stopped once the drive is torque-free
         cia402.CW_SHUTDOWN,
-        {},
-        {ds: State.STOPPED for ds in DRIVE_STATES if ds != cia402.OPERATION_ENABLED},
+        {
+            cia402.OPERATION_ENABLED: cia402.CW_QUICK_STOP,
+            cia402.QUICK_STOP_ACTIVE: cia402.CW_QUICK_STOP,  # until standstill (the machine)
+        },
+        {
+            ds: State.STOPPED
+            for ds in DRIVE_STATES
+            if ds not in (cia402.OPERATION_ENABLED, cia402.QUICK_STOP_ACTIVE)
+        },
     ),
     State.STOPPED: Walk(cia402.CW_SWITCH_ON),
 }
@@ -574,6 +595,17 @@ def hold_here(angle_rad: float, mo: Record, ctl: Controller) -> None:  # pragma:
 
 
 @njit(cache=True, nogil=True)
+def _stopped(p: Record, m: Record, c: Record, ds: int) -> bool:  # pragma: no cover - jitted
+    """May the torque go off now? The drive torque-free already; braking in QUICK STOP
+    ACTIVE until the joint is at rest (below standstill_rad_s) or state_timeout_s has
+    passed; a drive that does not even start the quick stop: after QUICK_STOP_MAX_CYCLES."""
+    if ds == cia402.QUICK_STOP_ACTIVE:
+        resting = abs(m.velocity_rad_s) < p.standstill_rad_s
+        return resting or c.state_cycles >= p.state_timeout_cycles
+    return bool((QUICK_STOP_DONE >> ds) & 1) or c.state_cycles >= QUICK_STOP_MAX_CYCLES
+
+
+@njit(cache=True, nogil=True)
 def drive_state_machine(  # pragma: no cover - jitted
     p: Record, m: Record, c: Record, mo: Record, o: Record, ctl: Controller
 ) -> None:
@@ -589,12 +621,15 @@ def drive_state_machine(  # pragma: no cover - jitted
         elif next_state == State.READY and (m.seen_operational & 3) != 3:
             next_state = -1  # both nodes OPERATIONAL first
     elif state == State.FAULT:
-        if c.fault_phase == 0 and (
-            (QUICK_STOP_DONE >> ds) & 1 or c.state_cycles >= QUICK_STOP_MAX_CYCLES
-        ):
+        if c.fault_phase == 0 and _stopped(p, m, c, ds):
             c.fault_phase = 1
         if c.fault_phase == 1:
             controlword = cia402.CW_DISABLE_VOLTAGE
+            if c.shutdown_requested:  # SIGTERM during the fault's stop: on out, torque off
+                next_state = State.SHUTTING_DOWN
+    elif state == State.SHUTTING_DOWN and ds == cia402.QUICK_STOP_ACTIVE:
+        if _stopped(p, m, c, ds):
+            controlword = cia402.CW_DISABLE_VOLTAGE  # at rest (or the time is up): torque off
     elif state == State.RESETTING:
         if c.reset_step < 2:  # bit 7 low, then high: the rising edge
             controlword = cia402.CW_FAULT_RESET if c.reset_step else cia402.CW_DISABLE_VOLTAGE
@@ -658,7 +693,7 @@ def run_motion(  # pragma: no cover - jitted
         _motion_done(c, mo, ctl, t_s, events)
     if c.state == State.STOPPING and t_s >= mo.end_s:
         write_hold(ctl.traj, mo.target_rad)
-        c.state = State.ENABLED
+        c.state = State.SHUTTING_DOWN if c.shutdown_requested else State.ENABLED
 
 
 # --- 7. control, 8. the torque sent ---------------------------------------------------------

@@ -146,6 +146,44 @@ def test_sigterm_stops_safely_and_exits_0(firmware_sim: SimProcess, tmp_path: Pa
     assert any(e.get("event") == "stopped" for e in daemon.events())
 
 
+@needs_fast_loop
+def test_sigterm_mid_gait_stops_the_leg_before_the_torque_goes_off(
+    firmware_sim: SimProcess, tmp_path: Path
+) -> None:
+    """SIGTERM (systemctl stop) in the swing of a gait: the `stop` run-out, then the quick
+    stop, then torque off, read in the telemetry: the joint is at rest before the torque
+    goes, and neither the desired nor the measured angle leaves the soft limits."""
+    import numpy as np
+
+    from kneectl.config import load_config
+    from kneectl.daemon.layout import State
+
+    cfg = load_config()
+    with running_daemon(firmware_sim.spec, tmp_path) as daemon:
+        assert daemon.command("enable")["ok"]
+        daemon.wait_state("ENABLED")
+        assert daemon.command("gait", speed_kph=1.0, cycles=3)["ok"]
+        daemon.wait_for(lambda s: s["motion"] == "gait", 10.0, "the gait to start")
+        daemon.wait_for(lambda s: abs(s["velocity_dps"]) > 60.0, 5.0, "the swing")
+        assert daemon.stop(signal.SIGTERM) == 0
+        rows = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
+    state = rows["state"].astype(int)
+    torque_states = (State.ENABLED, State.RUNNING, State.STOPPING, State.SHUTTING_DOWN)
+    term = int(np.argmax(state == State.STOPPING))  # SIGTERM: the run-out begins
+    assert state[term] == State.STOPPING and abs(rows["velocity_dps"][term]) > 20.0
+    off = term + int(np.argmax(rows["u_nm"][term:] == 0.0))  # the first cycle without torque
+    assert off > term and state[off - 1] in torque_states
+    assert np.all(state[term:off] != State.FAULT)
+    standstill = cfg.daemon.standstill_dps
+    assert abs(rows["velocity_dps"][off - 1]) <= standstill + 1.0, rows[off - 3 : off + 1]
+    lo, hi = cfg.limits.soft_angle_min_deg, cfg.limits.soft_angle_max_deg
+    run_out = slice(term, off)
+    assert np.all((lo <= rows["desired_deg"][run_out]) & (rows["desired_deg"][run_out] <= hi))
+    assert np.all((lo - 1.0 <= rows["actual_deg"][run_out]) & (rows["actual_deg"][run_out] <= hi))
+    # the run-out took stop_duration_s, not less (the leg is not dropped)
+    assert rows["t_s"][off] - rows["t_s"][term] >= 0.9 * cfg.daemon.stop_duration_s
+
+
 def test_kill_9_makes_the_drive_fault_within_its_heartbeat_consumer_time(
     firmware_sim: SimProcess, tmp_path: Path
 ) -> None:

@@ -286,6 +286,7 @@ PROBES: dict[str, Probe | str] = {
     "daemon.rx_window_s": params,
     "daemon.state_timeout_s": params,
     "daemon.stop_duration_s": params,
+    "daemon.standstill_dps": params,
     "daemon.boot_timeout_s": boot_wait,
     "daemon.sdo_timeout_s": bringup,
     "daemon.drive_heartbeat_ms": params,

@@ -379,7 +379,11 @@ def test_every_command_in_every_state(cfg: Config, cmd: Command, state: State) -
     accepted = state in ALLOWED_IN.get(cmd, ())
     assert rig.mb["ack_seq"] == 1 and rig.c["last_seq"] == 1
     assert rig.mb["result"] == (RESULT_ACCEPTED if accepted else RESULT_REFUSED_STATE)
-    if accepted:
+    if accepted and cmd == Command.SHUTDOWN and state in (State.RUNNING, State.STOPPING):
+        # a motion comes to its smooth stop first; run_motion shuts down at its end
+        assert (rig.c["state"], rig.mo["kind"]) == (State.STOPPING, Motion.NONE)
+        assert rig.c["shutdown_requested"]
+    elif accepted:
         assert (rig.c["state"], rig.mo["kind"]) == AFTER[cmd]
     else:
         assert (rig.c, rig.mo) == (before_cycle, before_motion)  # nothing else changed
@@ -497,7 +501,7 @@ def _walk(rig: Rig, state: State, drive_state: int, **cycle: int) -> tuple[int, 
         (State.STOPPING, OE, 0x0F, State.STOPPING),
         (State.DISABLING, OE, 0x07, State.DISABLING),
         (State.DISABLING, SO, 0x07, State.READY),
-        (State.SHUTTING_DOWN, OE, 0x06, State.SHUTTING_DOWN),
+        (State.SHUTTING_DOWN, OE, 0x02, State.SHUTTING_DOWN),  # a quick stop first
         (State.SHUTTING_DOWN, RTSO, 0x06, State.STOPPED),
     ],
 )
@@ -538,6 +542,47 @@ def test_fault_quick_stops_then_takes_the_voltage_away(rig: Rig) -> None:
     assert _walk(rig, State.FAULT, OE, state_cycles=3)[0] == 0x00  # and stays off
     # a drive that never reports the quick stop: torque off after 3 cycles all the same
     assert _walk(rig, State.FAULT, OE, fault_phase=0, state_cycles=3)[0] == 0x00
+
+
+def test_a_fault_keeps_braking_until_the_joint_is_at_rest_or_the_time_is_up(rig: Rig) -> None:
+    """QUICK STOP ACTIVE is the drive braking: the torque goes off at standstill, not at
+    once (the leg is not dropped while it moves), and after state_timeout_s at the latest."""
+    rest = rig.p["standstill_rad_s"]
+    timeout = int(rig.p["state_timeout_cycles"])
+    rig.m["velocity_rad_s"] = 10 * rest  # still moving
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=2)[0] == 0x02
+    assert rig.c["fault_phase"] == 0
+    rig.m["velocity_rad_s"] = 0.5 * rest
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=3)[0] == 0x00
+    rig.m["velocity_rad_s"] = 10 * rest  # never comes to rest: the bound
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=timeout - 1)[0] == 0x02
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=timeout)[0] == 0x00
+
+
+def test_sigterm_in_a_gait_runs_the_stop_then_quick_stops_then_takes_the_torque_off(
+    rig: Rig,
+) -> None:
+    rig.c["state"] = State.RUNNING
+    rig.mo["kind"] = Motion.GAIT
+    rig.ctl.out[O_X1D] = math.radians(30)
+    rig.ctl.out[O_DX1D] = math.radians(100)  # swinging
+    assert _command(rig, Command.SHUTDOWN) == RESULT_ACCEPTED
+    assert rig.c["state"] == State.STOPPING and rig.c["shutdown_requested"]
+    end_s = float(rig.mo["end_s"])
+    assert end_s == pytest.approx(1.0 + rig.p["stop_duration_s"])
+    assert rig.p["soft_min_rad"] <= rig.mo["target_rad"] <= rig.p["soft_max_rad"]
+    stages.run_motion(rig.p, rig.c, rig.mo, rig.ctl, end_s - 0.01, rig.events)
+    assert rig.c["state"] == State.STOPPING  # the run-out goes on with torque
+    stages.run_motion(rig.p, rig.c, rig.mo, rig.ctl, end_s, rig.events)
+    assert rig.c["state"] == State.SHUTTING_DOWN  # at rest: now the shutdown
+    rig.m["velocity_rad_s"] = 0.0
+    assert _walk(rig, State.SHUTTING_DOWN, OE, state_cycles=0)[0] == 0x02  # quick stop
+    rig.m["velocity_rad_s"] = 10 * rig.p["standstill_rad_s"]
+    assert _walk(rig, State.SHUTTING_DOWN, QSA, state_cycles=1)[0] == 0x02  # braking
+    rig.m["velocity_rad_s"] = 0.0
+    assert _walk(rig, State.SHUTTING_DOWN, QSA, state_cycles=2)[0] == 0x00  # at rest: off
+    _walk(rig, State.SHUTTING_DOWN, cia402.SWITCH_ON_DISABLED, state_cycles=3)
+    assert rig.c["state"] == State.STOPPED
 
 
 def test_reset_makes_the_rising_edge_then_walks_to_switched_on(rig: Rig) -> None:
