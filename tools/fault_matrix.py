@@ -44,6 +44,15 @@ ROWS = {
     "test_drive_sent_out_of_nmt_operational": "NMT enter pre-operational to the drive",
     "test_stuck_sensor_is_caught": "sensor stuck during a jog",
     "test_loop_overruns_in_a_row": "daemon stopped (SIGSTOP) for 20 ms",
+    "test_pdos_missing_every_other_cycle_fault_within_the_window": (
+        "sensor TPDO at every other SYNC only (an intermittent connector)"
+    ),
+    "test_disagreement_every_other_cycle_faults_within_the_window": (
+        "sensor 5° off at every other SYNC"
+    ),
+    "test_a_drive_whose_torque_does_not_follow_faults[14-1]": "drive ignores the torque, jog",
+    "test_a_drive_whose_torque_does_not_follow_faults[13-200]": "drive torque lags 200 SYNCs, jog",
+    "test_a_torque_that_oscillates_faults": "c2 = 3000 N·m·s/rad, no slew limit (a limit cycle)",
 }
 
 

@@ -600,8 +600,8 @@ def _stopped(p: Record, m: Record, c: Record, ds: int) -> bool:  # pragma: no co
     ACTIVE until the joint is at rest (below standstill_rad_s) or state_timeout_s has
     passed; a drive that does not even start the quick stop: after QUICK_STOP_MAX_CYCLES."""
     if ds == cia402.QUICK_STOP_ACTIVE:
-        resting = abs(m.velocity_rad_s) < p.standstill_rad_s
-        return resting or c.state_cycles >= p.state_timeout_cycles
+        resting: bool = abs(m.velocity_rad_s) < p.standstill_rad_s
+        return resting or bool(c.state_cycles >= p.state_timeout_cycles)
     return bool((QUICK_STOP_DONE >> ds) & 1) or c.state_cycles >= QUICK_STOP_MAX_CYCLES
 
 
