@@ -146,6 +146,9 @@ daemon:                         # kneectl run (docs/daemon.md)
   stop_duration_s: 0.6          # `stop` (and SIGTERM in a motion): the run-out to a hold
   standstill_dps: 2.0           # a quick stop takes the torque off below this (or after
                                 # state_timeout_s): the leg is not dropped while it moves
+  fault_torque_free_s: 0.01     # after a fault's torque off, a drive still not torque-free
+                                # loses the master heartbeat (its consumer then stops it
+                                # 50 ms after the last) and is sent NMT stop
   boot_timeout_s: 5.0
   sdo_timeout_s: 0.5
   drive_heartbeat_ms: 10        # 0x1017 on the drive: lost after limits.heartbeat_lost_periods

@@ -31,6 +31,7 @@ from firmware_sim.layout import (
     DRIVE,
     O_ABORT_CONNECTION,
     O_CONTROLWORD,
+    O_CONTROLWORD_IGNORED,
     O_DISTURBANCE_NM,
     O_ERROR_CODE,
     O_FAULT_REACTION_OPTION,
@@ -140,6 +141,8 @@ def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pra
     """What a written object does (by SDO or RPDO; the value is stored already)."""
     d = a.drive[0]
     if slot == O_CONTROLWORD:
+        if a.obj[DRIVE, O_CONTROLWORD_IGNORED]:
+            return  # injected: a drive that does not obey
         before = a.machine[0].state
         cia402.controlword(
             a.machine, int(value), int(a.obj[DRIVE, O_QUICK_STOP_OPTION]), d.under_voltage != 0

@@ -35,6 +35,7 @@ SUB_DROP_EVERY_SYNCS = 11
 SUB_SENSOR_JUMP_EVERY_SYNCS = 12
 SUB_TORQUE_LAG_SYNCS = 13
 SUB_TORQUE_IGNORED = 14
+SUB_CONTROLWORD_IGNORED = 15
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,6 +76,8 @@ FAULTS: tuple[FaultSpec, ...] = (
               "N: the torque follows the target with a time constant of N SYNCs; 0: at once"),
     FaultSpec("drive.torque_ignored", "drive", SUB_TORQUE_IGNORED, int,
               "1: the target torque is ignored, the torque stays as it was"),
+    FaultSpec("drive.controlword_ignored", "drive", SUB_CONTROLWORD_IGNORED, int,
+              "1: controlwords (RPDO or SDO) are ignored: the drive stays in its CiA 402 state"),
     FaultSpec("sensor.stuck", "sensor", SUB_SENSOR_STUCK, int,
               "1: the position value freezes at its current value"),
     FaultSpec("sensor.jump_deg", "sensor", SUB_SENSOR_JUMP_DEG, float,

@@ -49,7 +49,7 @@ SLOT_KEYS: tuple[tuple[int, int], ...] = (
     (0x1006, 0),  # communication cycle period, µs
     (0x1014, 0),  # COB-ID EMCY
     (0x1017, 0),  # producer heartbeat time, ms
-    *((0x5F00, sub) for sub in range(1, 15)),  # fault injection (firmware_sim/faults.py)
+    *((0x5F00, sub) for sub in range(1, 16)),  # fault injection (firmware_sim/faults.py)
     (0x6000, 0),  # sensor: operating parameters
     (0x6001, 0),  # sensor: measuring units per revolution
     (0x6002, 0),  # sensor: total measuring range (live)
@@ -99,6 +99,7 @@ O_DROP_EVERY_SYNCS = _slot(0x5F00, 11)
 O_SENSOR_JUMP_EVERY_SYNCS = _slot(0x5F00, 12)
 O_TORQUE_LAG_SYNCS = _slot(0x5F00, 13)
 O_TORQUE_IGNORED = _slot(0x5F00, 14)
+O_CONTROLWORD_IGNORED = _slot(0x5F00, 15)
 O_OPERATING_PARAMETERS = _slot(0x6000)
 O_RESOLUTION = _slot(0x6001)
 O_MEASURING_RANGE = _slot(0x6002)

@@ -421,6 +421,9 @@ class DaemonConfig:
     # a quick stop (a fault, a shutdown) takes the torque off once the joint is slower than
     # this, or after state_timeout_s
     standstill_dps: float = required(gt(0))
+    # after a fault's torque off, a drive not torque-free within this loses the master's
+    # heartbeat (its 0x1016 consumer stops it) and is sent NMT stop
+    fault_torque_free_s: float = required(gt(0))
     boot_timeout_s: float = required(gt(0))
     sdo_timeout_s: float = required(gt(0))
     drive_heartbeat_ms: int = required(between(1, 65535))  # 0x1017 written to the drive
@@ -641,6 +644,8 @@ def lost_detections_s(cfg: Config) -> tuple[tuple[str, float], ...]:
         ("limits.encoder_disagreement_cycles", lim.encoder_disagreement_cycles * period_s),
         ("limits.overruns_in_row", lim.overruns_in_row * period_s),
         ("limits.torque_following_cycles", lim.torque_following_cycles * period_s),
+        # a drive that does not obey is cut off (then its consumer, ≤ 200 ms, stops it)
+        ("daemon.fault_torque_free_s", cfg.daemon.fault_torque_free_s),
         ("limits.heartbeat_lost_periods", lim.heartbeat_lost_periods * heartbeat_s),
     )
 

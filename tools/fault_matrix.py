@@ -53,6 +53,9 @@ ROWS = {
     "test_a_drive_whose_torque_does_not_follow_faults[14-1]": "drive ignores the torque, jog",
     "test_a_drive_whose_torque_does_not_follow_faults[13-200]": "drive torque lags 200 SYNCs, jog",
     "test_a_torque_that_oscillates_faults": "c2 = 3000 N·m·s/rad, no slew limit (a limit cycle)",
+    "test_a_drive_that_ignores_the_controlword_is_cut_off_for_its_heartbeat_consumer": (
+        "drive ignores the controlword; sensor jump +40°"
+    ),
 }
 
 

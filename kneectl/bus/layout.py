@@ -37,6 +37,7 @@ SDO_REQUEST_BASE = 0x600
 HEARTBEAT_BASE = 0x700
 
 SYNC_DLC = 0
+NMT_DLC = 2  # command specifier, node-id
 EMCY_DLC = 8
 HEARTBEAT_DLC = 1
 PDOS_PER_DIRECTION = 4  # the connection set's four of each; bring-up disables those unused

@@ -113,6 +113,7 @@ def loop_parameters(cfg: Config, wire: int, fd: int, addr_len: int) -> np.ndarra
     p["state_timeout_cycles"] = max(1, round(dm.state_timeout_s / period_s))
     p["stop_duration_s"] = dm.stop_duration_s
     p["standstill_rad_s"] = math.radians(dm.standstill_dps)
+    p["torque_free_cycles"] = max(1, round(dm.fault_torque_free_s / period_s))
     p["soft_min_rad"] = math.radians(lim.soft_angle_min_deg)
     p["soft_max_rad"] = math.radians(lim.soft_angle_max_deg)
     p["approach_speed_rad_s"] = math.radians(dm.gait_approach_speed_dps)

@@ -235,6 +235,7 @@ PARAMS_FIELDS = (
     Field("state_timeout_cycles", I8),  # the drive must follow a 402 command within these
     Field("stop_duration_s", F8),
     Field("standstill_rad_s", F8),  # a quick stop's torque goes off below this joint speed
+    Field("torque_free_cycles", I8),  # after the fault's torque off, the drive must be free
     Field("soft_min_rad", F8),
     Field("soft_max_rad", F8),
     Field("approach_speed_rad_s", F8),  # the jog to a gait's entry angle
@@ -327,6 +328,11 @@ CYCLE_FIELDS = (  # the daemon's state machine (stages.take_command, drive_state
     Field("saturated_cycles", I8, "saturated_cycles"),
     Field("held_cycles", I8, "held_cycles"),  # torque cycles without this SYNC's readings
     Field("shutdown_requested", B1),  # SIGTERM: after the motion's smooth stop, shut down
+    Field("fault_phase_cycles", I8),  # state_cycles when the fault's phase began
+    # a drive not torque-free after the fault's torque off (phase 2): the master heartbeat
+    # is withheld, so that its own consumer (0x1016) stops it; cleared by reset
+    Field("master_silent", B1),
+    Field("nmt_command", I8),  # an NMT command for the drive, sent this cycle (0: none)
 )
 
 MOTION_FIELDS = (  # stages.take_command and run_motion

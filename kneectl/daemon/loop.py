@@ -111,7 +111,7 @@ def run_loop(  # pragma: no cover - jitted
         sync_ns = now_ns(io.ts)
         if not _send(p, io, layout.SYNC_COB, layout.SYNC_DLC):
             c.send_errors += 1
-        if sync_ns >= next_heartbeat:
+        if sync_ns >= next_heartbeat and not c.master_silent:
             io.txdata[0] = NmtState.OPERATIONAL
             if not _send(p, io, master_heartbeat_cob, layout.HEARTBEAT_DLC):
                 c.send_errors += 1
@@ -141,6 +141,13 @@ def run_loop(  # pragma: no cover - jitted
         elif c.send_errors < p.pdo_missing_cycles:
             c.send_errors = 0
         rpdo_ns = now_ns(io.ts)
+
+        if c.nmt_command != 0:  # e.g. NMT stop to a drive that does not obey (stages)
+            io.txdata[0] = c.nmt_command
+            io.txdata[1] = p.drive_id
+            if not _send(p, io, layout.NMT_COB, layout.NMT_DLC):
+                c.send_errors += 1
+            c.nmt_command = 0
 
         # 6. bookkeeping: overruns, the state event, telemetry, status
         if rpdo_ns > deadline + period:

@@ -42,7 +42,7 @@ from kneectl.bus.frames import (
     frame_u32,
     read_field,
 )
-from kneectl.bus.nmt import STATE_MASK, NmtState
+from kneectl.bus.nmt import STATE_MASK, NmtCommand, NmtState
 from kneectl.control.kernel import (
     I_ANGLE_RAD,
     I_TIME_S,
@@ -445,6 +445,10 @@ def take_command(  # pragma: no cover - jitted
         elif cmd == Command.STOP:
             _smooth_stop(p, c, mo, ctl, t_s)
         elif cmd == Command.RESET:
+            if c.master_silent:  # the drive was cut off: heartbeat again, back to OPERATIONAL
+                c.master_silent = False
+                c.nmt_command = NmtCommand.START
+                m.seen_operational &= ~1  # its NMT check waits for OPERATIONAL again
             c.state = State.RESETTING
             c.state_cycles = 0
             c.reset_step = 0
@@ -568,6 +572,16 @@ QUICK_STOP_DONE = state_mask(
     (cia402.QUICK_STOP_ACTIVE, cia402.SWITCH_ON_DISABLED, cia402.FAULT, cia402.NOT_READY)
 )
 QUICK_STOP_MAX_CYCLES = 3  # then torque off whatever the drive says
+# the drive states without torque (the power stage off)
+TORQUE_FREE = state_mask(
+    (
+        cia402.NOT_READY,
+        cia402.SWITCH_ON_DISABLED,
+        cia402.READY_TO_SWITCH_ON,
+        cia402.SWITCHED_ON,
+        cia402.FAULT,
+    )
+)
 
 
 def _tables() -> tuple[np.ndarray, np.ndarray]:
@@ -623,10 +637,18 @@ def drive_state_machine(  # pragma: no cover - jitted
     elif state == State.FAULT:
         if c.fault_phase == 0 and _stopped(p, m, c, ds):
             c.fault_phase = 1
-        if c.fault_phase == 1:
+            c.fault_phase_cycles = c.state_cycles
+        if c.fault_phase >= 1:
             controlword = cia402.CW_DISABLE_VOLTAGE
             if c.shutdown_requested:  # SIGTERM during the fault's stop: on out, torque off
                 next_state = State.SHUTTING_DOWN
+        torque_free = (TORQUE_FREE >> ds) & 1 != 0
+        late = c.state_cycles - c.fault_phase_cycles >= p.torque_free_cycles
+        if c.fault_phase == 1 and not torque_free and late:
+            # it does not obey: no more master heartbeat (its consumer stops it), NMT stop
+            c.fault_phase = 2
+            c.master_silent = True
+            c.nmt_command = NmtCommand.STOP
     elif state == State.SHUTTING_DOWN and ds == cia402.QUICK_STOP_ACTIVE:
         if _stopped(p, m, c, ds):
             controlword = cia402.CW_DISABLE_VOLTAGE  # at rest (or the time is up): torque off

@@ -32,6 +32,7 @@ from tests.busutil import SimProcess, sync_period_s
 from tests.integration.daemon_util import (
     DRIVE_RPDO1,
     DRIVE_TPDO1,
+    MASTER_HEARTBEAT,
     SYNC,
     BusWatch,
     DaemonProcess,
@@ -50,6 +51,7 @@ SENSOR_TPDO1 = 0x182
 SILENT, HEARTBEAT_SILENT, DROP_TPDOS, DELAY_US, MALFORMED = 1, 2, 3, 4, 5
 OVER_CURRENT, UNDER_VOLTAGE, DISTURBANCE_NM, SENSOR_STUCK, SENSOR_JUMP_DEG = 6, 7, 8, 9, 10
 DROP_EVERY, SENSOR_JUMP_EVERY, TORQUE_LAG_SYNCS, TORQUE_IGNORED = 11, 12, 13, 14
+CONTROLWORD_IGNORED = 15
 
 SAFE_DRIVE_STATES = (C.QUICK_STOP_ACTIVE, C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON)
 TORQUE_FREE_STATES = (C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON, C.NOT_READY)
@@ -424,6 +426,55 @@ def test_a_drive_whose_torque_does_not_follow_faults(rig: Rig, sub: int, value: 
     rig.figures["_status"] = fault
     assert rig.safe_state_syncs() <= 3
     rig.clear_and_reset(DRIVE, sub, 0)
+
+
+@pytest.mark.daemon_edits(
+    {"daemon.drive_heartbeat_consumer_ms": SHIPPED.daemon.drive_heartbeat_consumer_ms}
+)
+def test_a_drive_that_ignores_the_controlword_is_cut_off_for_its_heartbeat_consumer(
+    rig: Rig,
+) -> None:
+    """In FAULT the drive stays in OPERATION ENABLED whatever it is sent: the daemon stops
+    the master heartbeat and sends it NMT stop. Its consumer (the exoskeleton's 50 ms, not
+    the bench's 200) then stops it within 200 ms of the FAULT: the last heartbeat + 50 ms.
+    (firmware_sim's drive also quick-stops on leaving NMT OPERATIONAL; in STOPPED it sends
+    no PDO and no EMCY, so its state is read after the reset's NMT start.)"""
+    consumer_s = SHIPPED.daemon.drive_heartbeat_consumer_ms * 1e-3
+    rig.enable(hold_deg=30.0)
+    rig.watch.inject(DRIVE, CONTROLWORD_IGNORED, 1)
+    rig.trip(SENSOR, SENSOR_JUMP_DEG, 40.0, "angle_limit")
+    time.sleep(0.5)
+    frames = rig.watch.frames(since=rig.mark)
+    stop_at = next(
+        i
+        for i, f in enumerate(frames)
+        if f.cob_id == DRIVE_RPDO1 and controlword(f) in STOP_CONTROLWORDS
+    )
+    fault_s = frames[stop_at].time_s
+    after = [f for f in frames[stop_at:] if f.cob_id == DRIVE_TPDO1]
+    assert after and all(_state(drive_statusword(f)) == C.OPERATION_ENABLED for f in after[:5])
+    nmt_stop = next(f for f in frames if f.cob_id == 0x000 and f.data[:2] == bytes([0x02, 1]))
+    beats = [f.time_s for f in frames if f.cob_id == MASTER_HEARTBEAT]
+    assert not [t for t in beats if t > nmt_stop.time_s], "the master heartbeat went on"
+    last_beat = max(t for t in beats if t <= nmt_stop.time_s)
+    cut_ms = (nmt_stop.time_s - fault_s) * 1000.0
+    stopped_ms = (last_beat + consumer_s - fault_s) * 1000.0
+    rig.record(cut_off_ms=round(cut_ms, 1), consumer_stops_it_by_ms=round(stopped_ms, 1))
+    assert stopped_ms <= 200.0, (cut_ms, stopped_ms)
+    rig.watch.inject(SENSOR, SENSOR_JUMP_DEG, 0.0)
+    mark = rig.watch.mark()
+    assert rig.daemon.command("reset")["ok"]  # NMT start to the drive, heartbeat again
+    rig.watch.inject(DRIVE, CONTROLWORD_IGNORED, 0)
+    back = rig.watch.recorder.wait_for(lambda f: f.cob_id == DRIVE_TPDO1, 2.0, mark)
+    assert back is not None, "no drive TPDO after the NMT start"
+    assert _state(drive_statusword(back)) in TORQUE_FREE_STATES, hex(drive_statusword(back))
+    assert drive_torque_permille(back) == 0
+    for _ in range(3):  # the first reset ran while the drive still ignored it
+        status = rig.daemon.wait_for(lambda s: s["state"] in ("READY", "FAULT"), 10.0, "reset")
+        if status["state"] == "READY":
+            break
+        rig.daemon.command("reset")
+    assert rig.daemon.status()["state"] == "READY"
 
 
 # the limit cycle of a controller with too much gain and no slew limit (in simulation it

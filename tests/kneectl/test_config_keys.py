@@ -287,6 +287,7 @@ PROBES: dict[str, Probe | str] = {
     "daemon.state_timeout_s": params,
     "daemon.stop_duration_s": params,
     "daemon.standstill_dps": params,
+    "daemon.fault_torque_free_s": params,
     "daemon.boot_timeout_s": boot_wait,
     "daemon.sdo_timeout_s": bringup,
     "daemon.drive_heartbeat_ms": params,

@@ -559,6 +559,32 @@ def test_a_fault_keeps_braking_until_the_joint_is_at_rest_or_the_time_is_up(rig:
     assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=timeout)[0] == 0x00
 
 
+def test_a_drive_still_enabled_after_the_torque_off_is_cut_off_then_restarted_on_reset(
+    rig: Rig,
+) -> None:
+    """A drive that ignores the controlword: N cycles after disable voltage it is still in
+    OPERATION ENABLED; the master heartbeat is withheld (its 0x1016 consumer stops it) and
+    NMT stop is sent. A reset gives it the heartbeat again and NMT start."""
+    n = int(rig.p["torque_free_cycles"])
+    _walk(rig, State.FAULT, OE, fault_phase=0, state_cycles=3)  # torque off: phase 1
+    assert rig.c["fault_phase"] == 1 and rig.c["fault_phase_cycles"] == 3
+    _walk(rig, State.FAULT, OE, state_cycles=3 + n - 1)
+    assert rig.c["fault_phase"] == 1 and not rig.c["master_silent"]
+    assert _walk(rig, State.FAULT, OE, state_cycles=3 + n)[0] == 0x00
+    assert rig.c["fault_phase"] == 2 and rig.c["master_silent"]
+    assert rig.c["nmt_command"] == 0x02  # NMT stop
+    # a drive that obeys is torque-free by then: nothing of this
+    r = Rig(rig.cfg)
+    _walk(r, State.FAULT, OE, fault_phase=0, state_cycles=3)
+    _walk(r, State.FAULT, SOD, state_cycles=3 + n)
+    assert r.c["fault_phase"] == 1 and not r.c["master_silent"] and r.c["nmt_command"] == 0
+    rig.c["nmt_command"] = 0  # sent (loop.run_loop)
+    rig.m["seen_operational"] = 3
+    assert _command(rig, Command.RESET) == RESULT_ACCEPTED
+    assert not rig.c["master_silent"] and rig.c["nmt_command"] == 0x01  # NMT start
+    assert rig.m["seen_operational"] == 2  # the drive's NMT check re-arms when it is back
+
+
 def test_sigterm_in_a_gait_runs_the_stop_then_quick_stops_then_takes_the_torque_off(
     rig: Rig,
 ) -> None:
