@@ -316,6 +316,23 @@ def run_daemon_of(tree: Path, spec: BusSpec, seconds: float, subject: str) -> di
     return {"error": f"no result (exit {proc.returncode}): {proc.stderr[-500:]}"}
 
 
+def _known_keys(path: Path, edits: dict[str, Any]) -> dict[str, Any]:
+    """The edits whose keys the file has (an older tree's schema lacks newer keys)."""
+    import yaml
+
+    doc = yaml.safe_load(path.read_text())
+
+    def has(key: str) -> bool:
+        node = doc
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                return False
+            node = node[part]
+        return True
+
+    return {k: v for k, v in edits.items() if has(k)}
+
+
 def startup_of(tree: Path, spec: BusSpec, cache_dir: Path, workdir: Path) -> dict[str, float]:
     """``kneectl run`` of ``tree`` with NUMBA_CACHE_DIR=cache_dir, against a firmware_sim
     already up: seconds from spawn to READY, and the compile time the daemon logs."""
@@ -324,7 +341,8 @@ def startup_of(tree: Path, spec: BusSpec, cache_dir: Path, workdir: Path) -> dic
 
     config = workdir / "kneectl.yaml"
     # the bench profile's tolerances on the tree's own file (its loader may not read profiles)
-    config.write_text(edited_yaml(tree / "etc" / "kneectl.yaml", profile_changes(BENCH_PROFILE)))
+    base = tree / "etc" / "kneectl.yaml"
+    config.write_text(edited_yaml(base, _known_keys(base, profile_changes(BENCH_PROFILE))))
     socket_path = workdir / "startup.sock"
     log_path = workdir / "startup.log"
     argv = [tree_python(tree), *daemon_argv(config, spec, socket_path, workdir)[1:]]
