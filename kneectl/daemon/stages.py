@@ -659,9 +659,11 @@ def drive_state_machine(  # pragma: no cover - jitted
             controlword = cia402.CW_DISABLE_VOLTAGE
             if c.shutdown_requested:  # SIGTERM during the fault's stop: on out, torque off
                 next_state = State.SHUTTING_DOWN
-        torque_free = (TORQUE_FREE >> ds) & 1 != 0
+        # evidence, not silence: this SYNC's statusword says it still has torque (a drive
+        # that sends nothing, e.g. one sent to PRE-OPERATIONAL, is the PDO checks' case)
+        has_torque = (m.got & GOT_TPDO1) != 0 and (TORQUE_FREE >> ds) & 1 == 0
         late = c.state_cycles - c.fault_phase_cycles >= p.torque_free_cycles
-        if c.fault_phase == 1 and not torque_free and late:
+        if c.fault_phase == 1 and has_torque and late:
             # it does not obey: no more master heartbeat (its consumer stops it), NMT stop
             c.fault_phase = 2
             c.master_silent = True

@@ -601,6 +601,7 @@ def test_a_drive_still_enabled_after_the_torque_off_is_cut_off_then_restarted_on
     OPERATION ENABLED; the master heartbeat is withheld (its 0x1016 consumer stops it) and
     NMT stop is sent. A reset gives it the heartbeat again and NMT start."""
     n = int(rig.p["torque_free_cycles"])
+    rig.m["got"] = GOT_ALL  # its statusword of this SYNC
     _walk(rig, State.FAULT, OE, fault_phase=0, state_cycles=3)  # torque off: phase 1
     assert rig.c["fault_phase"] == 1 and rig.c["fault_phase_cycles"] == 3
     _walk(rig, State.FAULT, OE, state_cycles=3 + n - 1)
@@ -608,8 +609,15 @@ def test_a_drive_still_enabled_after_the_torque_off_is_cut_off_then_restarted_on
     assert _walk(rig, State.FAULT, OE, state_cycles=3 + n)[0] == 0x00
     assert rig.c["fault_phase"] == 2 and rig.c["master_silent"]
     assert rig.c["nmt_command"] == 0x02  # NMT stop
+    # a drive that sends no statusword (sent to PRE-OPERATIONAL, say): no evidence, no cut
+    r0 = Rig(rig.cfg)
+    r0.m["got"] = GOT_SENSOR
+    _walk(r0, State.FAULT, OE, fault_phase=0, state_cycles=3)
+    _walk(r0, State.FAULT, OE, state_cycles=3 + n)
+    assert r0.c["fault_phase"] == 1 and not r0.c["master_silent"]
     # a drive that obeys is torque-free by then: nothing of this
     r = Rig(rig.cfg)
+    r.m["got"] = GOT_ALL
     _walk(r, State.FAULT, OE, fault_phase=0, state_cycles=3)
     _walk(r, State.FAULT, SOD, state_cycles=3 + n)
     assert r.c["fault_phase"] == 1 and not r.c["master_silent"] and r.c["nmt_command"] == 0
