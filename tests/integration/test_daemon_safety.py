@@ -360,19 +360,14 @@ def test_sensor_pdos_missing_below_the_limit_hold_the_torque(rig: Rig) -> None:
     assert changed > len(with_angle) // 4, (changed, len(with_angle))
 
 
-EXOSKELETON_WINDOWS = {
-    f"limits.{key}": getattr(SHIPPED.limits, key)
-    for key in (
-        "window_cycles",
-        "pdo_missing_in_window_max",
-        "encoder_disagreement_in_window_max",
-        "held_in_window_max",
-    )
-}
+def _exoskeleton(*keys: str) -> dict[str, Any]:
+    """The exoskeleton's N-of-M window and the given rules' N (the others keep the bench
+    profile's, or this machine's stalls trip one of them first)."""
+    return {f"limits.{k}": getattr(SHIPPED.limits, k) for k in ("window_cycles", *keys)}
 
 
 @needs_fast_loop
-@pytest.mark.daemon_edits(EXOSKELETON_WINDOWS)
+@pytest.mark.daemon_edits(_exoskeleton("pdo_missing_in_window_max"))
 def test_pdos_missing_every_other_cycle_fault_within_the_window(rig: Rig) -> None:
     """An intermittent connector: the sensor's TPDO at every other SYNC only, for ever.
     Never two in a row (the streak rule alone held the torque on every other cycle for
@@ -388,7 +383,7 @@ def test_pdos_missing_every_other_cycle_fault_within_the_window(rig: Rig) -> Non
 
 
 @needs_fast_loop
-@pytest.mark.daemon_edits(EXOSKELETON_WINDOWS)
+@pytest.mark.daemon_edits(_exoskeleton("encoder_disagreement_in_window_max"))
 def test_disagreement_every_other_cycle_faults_within_the_window(rig: Rig) -> None:
     """The sensor 5° off at every other SYNC: never two disagreeing pairs in a row (the
     streak rule, 2, never trips), more than N of the last M do."""
