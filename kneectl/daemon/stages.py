@@ -379,9 +379,9 @@ def target_allowed(p: Record, cmd: int, arg0: float, arg1: float) -> bool:  # pr
     trajectory.gait.max_speed_kph, of 1 to daemon.max_gait_cycles cycles (its range is the
     configured one, inside the soft limits: kneectl/config.py)."""
     if cmd == Command.JOG:
-        return bool(p.soft_min_rad <= arg0 <= p.soft_max_rad and 0.0 < arg1 <= p.jog_max_rad_s)
+        return p.soft_min_rad <= arg0 <= p.soft_max_rad and 0.0 < arg1 <= p.jog_max_rad_s
     if cmd == Command.GAIT:
-        return bool(arg0 >= p.gait_min_cycle_s and 1.0 <= arg1 <= p.max_gait_cycles)
+        return arg0 >= p.gait_min_cycle_s and 1.0 <= arg1 <= p.max_gait_cycles
     return True
 
 
