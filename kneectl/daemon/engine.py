@@ -31,7 +31,6 @@ from kneectl.daemon.layout import (
     OUTPUT,
     PARAMS,
     RESULT_ACCEPTED,
-    RESULT_REFUSED_LIMITS,
     RX,
     STATUS,
     STATUS_PARTS,
@@ -120,10 +119,6 @@ def loop_parameters(cfg: Config, wire: int, fd: int, addr_len: int) -> np.ndarra
     p["approach_speed_rad_s"] = math.radians(dm.gait_approach_speed_dps)
     p["gait_entry_phase_rad"] = entry_phase
     p["gait_entry_rad"] = entry_rad
-    p["jog_max_rad_s"] = math.radians(cfg.trajectory.jog.max_speed_dps)
-    gait = cfg.trajectory.gait
-    p["gait_min_cycle_s"] = trajectory.gait_cycle_s(gait, gait.max_speed_kph)
-    p["max_gait_cycles"] = dm.max_gait_cycles
     return params
 
 
@@ -308,8 +303,6 @@ class ControlLoop:
             result = int(mb["result"])
         if result == RESULT_ACCEPTED:
             return CommandResult(True, result, "")
-        if result == RESULT_REFUSED_LIMITS:
-            return CommandResult(False, result, "its target is outside the limits")
         return CommandResult(False, result, "not allowed in this state")
 
     def stop_now(self) -> None:

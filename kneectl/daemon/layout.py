@@ -119,7 +119,6 @@ ALLOWED_MASKS = np.array([state_mask(ALLOWED_IN.get(c, ())) for c in Command], n
 
 RESULT_ACCEPTED = 1
 RESULT_REFUSED_STATE = 2  # not allowed in the state the cycle was in when it took it
-RESULT_REFUSED_LIMITS = 3  # its target outside the limits (the cycle's own check)
 
 
 class Motion(IntEnum):
@@ -242,10 +241,6 @@ PARAMS_FIELDS = (
     Field("approach_speed_rad_s", F8),  # the jog to a gait's entry angle
     Field("gait_entry_phase_rad", F8),  # a phase of the gait where ẋ1d = 0 (docs/daemon.md)
     Field("gait_entry_rad", F8),  # x1d at that phase
-    # what the cycle re-checks each motion command against (the socket checked it first)
-    Field("jog_max_rad_s", F8),
-    Field("gait_min_cycle_s", F8),  # the gait cycle at trajectory.gait.max_speed_kph
-    Field("max_gait_cycles", I8),
 )
 
 MAILBOX_FIELDS = (

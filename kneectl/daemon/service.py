@@ -37,7 +37,6 @@ from kneectl.daemon.layout import (
     COMMAND_NAMES,
     MOTION_NAMES,
     RESULT_ACCEPTED,
-    RESULT_REFUSED_LIMITS,
     RESULT_REFUSED_STATE,
     SOCKET_COMMANDS,
     STATE_NAMES,
@@ -329,8 +328,7 @@ class Daemon:
         result = self.loop.command(command, a0, a1)
         if not result.accepted:
             now = self.status()["state"]
-            kinds = {RESULT_REFUSED_STATE: "state", RESULT_REFUSED_LIMITS: "limits"}
-            kind = kinds.get(result.result, "busy")
+            kind = "state" if result.result == RESULT_REFUSED_STATE else "busy"
             return reply_error(kind, f"{request.cmd}: {result.reason} ({now})", request.id)
         self.log.info("request", cmd=request.cmd, **{k: v for k, v in args.items()})
         return reply_ok({"cmd": request.cmd, "status": self.status()}, request.id)

@@ -76,7 +76,6 @@ from kneectl.daemon.layout import (
     GOT_TPDO1,
     GOT_TPDO2,
     RESULT_ACCEPTED,
-    RESULT_REFUSED_LIMITS,
     RESULT_REFUSED_STATE,
     TORQUE_STATE_MASK,
     Command,
@@ -372,20 +371,6 @@ def command_allowed(cmd: int, state: int) -> bool:  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
-def target_allowed(p: Record, cmd: int, arg0: float, arg1: float) -> bool:  # pragma: no cover
-    """The cycle's own check of a motion's target (the control socket checked it before; a
-    mailbox written by anything else is checked all the same): a jog to an angle inside
-    the soft limits at a speed up to trajectory.jog.max_speed_dps; a gait no faster than
-    trajectory.gait.max_speed_kph, of 1 to daemon.max_gait_cycles cycles (its range is the
-    configured one, inside the soft limits: kneectl/config.py)."""
-    if cmd == Command.JOG:
-        return p.soft_min_rad <= arg0 <= p.soft_max_rad and 0.0 < arg1 <= p.jog_max_rad_s
-    if cmd == Command.GAIT:
-        return arg0 >= p.gait_min_cycle_s and 1.0 <= arg1 <= p.max_gait_cycles
-    return True
-
-
-@njit(cache=True, nogil=True)
 def _move_to(  # pragma: no cover - jitted
     mo: Record, ctl: Controller, t_s: float, target_rad: float, speed_rad_s: float
 ) -> None:
@@ -437,9 +422,7 @@ def take_command(  # pragma: no cover - jitted
     arg0 = mb.arg0
     arg1 = mb.arg1
     result = RESULT_REFUSED_STATE
-    if command_allowed(cmd, c.state) and not target_allowed(p, cmd, arg0, arg1):
-        result = RESULT_REFUSED_LIMITS
-    elif command_allowed(cmd, c.state):
+    if command_allowed(cmd, c.state):
         result = RESULT_ACCEPTED
         if cmd == Command.ENABLE:
             c.state = State.ENABLING

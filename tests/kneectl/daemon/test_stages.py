@@ -25,7 +25,6 @@ from kneectl.daemon.layout import (
     GOT_TPDO1,
     GOT_TPDO2,
     RESULT_ACCEPTED,
-    RESULT_REFUSED_LIMITS,
     RESULT_REFUSED_STATE,
     STATE_NAMES,
     Command,
@@ -403,40 +402,6 @@ def _command(rig: Rig, cmd: Command, arg0: float = 0.0, arg1: float = 0.0, t_s: 
     rig.mb["seq"] += 1
     stages.take_command(rig.p, rig.mb, rig.c, rig.m, rig.rx, rig.mo, rig.ctl, 77, t_s, rig.events)
     return int(rig.mb["result"])
-
-
-@pytest.mark.parametrize(
-    ("cmd", "arg0", "arg1"),
-    [
-        (Command.JOG, math.radians(61), math.radians(30)),  # past the soft limit (60°)
-        (Command.JOG, math.radians(-1), math.radians(30)),
-        (Command.JOG, math.radians(30), math.radians(91)),  # faster than jog.max_speed_dps
-        (Command.JOG, math.nan, math.radians(30)),
-        (Command.JOG, math.radians(30), 0.0),
-        (Command.GAIT, 1.0, 3),  # a cycle shorter than at max_speed_kph (1.92 s)
-        (Command.GAIT, math.nan, 3),
-        (Command.GAIT, 2.8, 0),
-        (Command.GAIT, 2.8, 1001),  # more than daemon.max_gait_cycles
-    ],
-)
-def test_the_cycle_refuses_a_motion_whose_target_is_outside_the_limits(
-    rig: Rig, cmd: Command, arg0: float, arg1: float
-) -> None:
-    rig.c["state"] = State.ENABLED
-    before = rig.c.copy()
-    assert _command(rig, cmd, arg0, arg1) == RESULT_REFUSED_LIMITS
-    assert rig.c["state"] == State.ENABLED and rig.mo["kind"] == Motion.NONE
-    before["last_seq"] = rig.c["last_seq"]
-    assert rig.c == before
-    assert (
-        _command(
-            rig,
-            cmd,
-            2.8 if cmd == Command.GAIT else math.radians(30),
-            3 if cmd == Command.GAIT else math.radians(30),
-        )
-        == RESULT_ACCEPTED
-    )
 
 
 def test_jog_gait_and_stop_write_their_trajectories(rig: Rig) -> None:
