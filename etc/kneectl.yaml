@@ -63,6 +63,15 @@ limits:                         # BRIEF §4
   heartbeat_lost_periods: 3
   tracking_error_deg: 10.0
   overruns_in_row: 5
+  held_cycles_max: 3            # torque held (no fresh angle/velocity, or a disagreeing pair)
+  window_cycles: 50             # N of M: a 50 ms window (docs/daemon.md says why) in which
+  pdo_missing_in_window_max: 10 # more than 10 cycles without a drive (or sensor) PDO,
+  encoder_disagreement_in_window_max: 5  # more than 5 disagreeing pairs,
+  held_in_window_max: 10        # or more than 10 held torque cycles fault
+  torque_following_band_nm: 5.0 # 0x6077 this far off the torque sent two periods before,
+  torque_following_cycles: 5    # 5 SYNCs in a row: the drive does not do what it is told
+  torque_reversal_fraction: 0.5 # a reversal: the torque from beyond +30 N·m to beyond -30;
+  torque_reversals_in_window_max: 4  # more than 4 in window_cycles: an oscillation (≥ 40 Hz)
 
 loop:
   period_s: 0.001
@@ -136,7 +145,12 @@ daemon:                         # kneectl run (docs/daemon.md)
   cpu: -1                       # pin the cycle thread to this CPU; -1: leave it to the kernel
   rx_window_s: 0.0008           # after SYNC, wait this long for the cycle's TPDOs
   state_timeout_s: 0.5          # the drive must follow a CiA 402 command within this
-  stop_duration_s: 0.6          # `stop`: the smooth run-out to a hold
+  stop_duration_s: 0.6          # `stop` (and SIGTERM in a motion): the run-out to a hold
+  standstill_dps: 2.0           # a quick stop takes the torque off below this (or after
+                                # state_timeout_s): the leg is not dropped while it moves
+  fault_torque_free_s: 0.01     # after a fault's torque off, a drive still not torque-free
+                                # loses the master heartbeat (its consumer then stops it
+                                # 50 ms after the last) and is sent NMT stop
   boot_timeout_s: 5.0
   sdo_timeout_s: 0.5
   drive_heartbeat_ms: 10        # 0x1017 on the drive: lost after limits.heartbeat_lost_periods

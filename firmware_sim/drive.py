@@ -31,6 +31,7 @@ from firmware_sim.layout import (
     DRIVE,
     O_ABORT_CONNECTION,
     O_CONTROLWORD,
+    O_CONTROLWORD_IGNORED,
     O_DISTURBANCE_NM,
     O_ERROR_CODE,
     O_FAULT_REACTION_OPTION,
@@ -46,6 +47,8 @@ from firmware_sim.layout import (
     O_STATUSWORD,
     O_TARGET_TORQUE,
     O_TORQUE,
+    O_TORQUE_IGNORED,
+    O_TORQUE_LAG_SYNCS,
     O_UNDER_VOLTAGE,
     O_VELOCITY,
     SimArrays,
@@ -138,6 +141,8 @@ def on_write(a: SimArrays, slot: int, value: float, now_ns: int) -> None:  # pra
     """What a written object does (by SDO or RPDO; the value is stored already)."""
     d = a.drive[0]
     if slot == O_CONTROLWORD:
+        if a.obj[DRIVE, O_CONTROLWORD_IGNORED]:
+            return  # injected: a drive that does not obey
         before = a.machine[0].state
         cia402.controlword(
             a.machine, int(value), int(a.obj[DRIVE, O_QUICK_STOP_OPTION]), d.under_voltage != 0
@@ -247,8 +252,13 @@ def control(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     limited = False
     if out == cia402.OUT_COMMAND:
         target = 0 if d.sync_lost else int(obj[DRIVE, O_TARGET_TORQUE])
+        if obj[DRIVE, O_TORQUE_IGNORED]:  # injected: a drive that does not do as it is told
+            target = d.torque_permille
         permille = int(clamp(target, -limit, limit))
         limited = permille != target
+        lag = int(obj[DRIVE, O_TORQUE_LAG_SYNCS])
+        if lag > 0:  # injected: a first-order lag of lag SYNCs (or idle ticks)
+            permille = d.torque_permille + int((permille - d.torque_permille) / lag)
     elif out == cia402.OUT_QUICK_STOP:
         option = int(obj[DRIVE, O_QUICK_STOP_OPTION])
         decel = (

@@ -31,6 +31,11 @@ SUB_UNDER_VOLTAGE = 7
 SUB_DISTURBANCE_NM = 8
 SUB_SENSOR_STUCK = 9
 SUB_SENSOR_JUMP_DEG = 10
+SUB_DROP_EVERY_SYNCS = 11
+SUB_SENSOR_JUMP_EVERY_SYNCS = 12
+SUB_TORQUE_LAG_SYNCS = 13
+SUB_TORQUE_IGNORED = 14
+SUB_CONTROLWORD_IGNORED = 15
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +60,8 @@ FAULTS: tuple[FaultSpec, ...] = (
     *_both("heartbeat_silent", SUB_HEARTBEAT_SILENT, "1: heartbeats stop, PDOs and SDO go on"),
     *_both("drop_tpdos", SUB_DROP_TPDO_SYNCS, "N: no TPDO of this node at the next N SYNCs "
            "(reads back what is left)"),
+    *_both("drop_every", SUB_DROP_EVERY_SYNCS, "K: no TPDO of this node at every K-th SYNC, "
+           "for ever (2: every other; an intermittent connector); 0: off"),
     *_both("delay_tpdos_us", SUB_TPDO_DELAY_US, "D: every TPDO leaves D µs after its SYNC "
            "(0: at once)"),
     *_both("malformed_tpdos", SUB_MALFORMED_TPDO_SYNCS, "N: TPDO1 of the next N SYNCs goes "
@@ -65,10 +72,18 @@ FAULTS: tuple[FaultSpec, ...] = (
               "1: supply under-voltage (EMCY 0x3220); fault reset fails until 0"),
     FaultSpec("drive.disturbance_nm", "drive", SUB_DISTURBANCE_NM, float,
               "external torque on the joint, N·m (REAL32), held until changed"),
+    FaultSpec("drive.torque_lag_syncs", "drive", SUB_TORQUE_LAG_SYNCS, int,
+              "N: the torque follows the target with a time constant of N SYNCs; 0: at once"),
+    FaultSpec("drive.torque_ignored", "drive", SUB_TORQUE_IGNORED, int,
+              "1: the target torque is ignored, the torque stays as it was"),
+    FaultSpec("drive.controlword_ignored", "drive", SUB_CONTROLWORD_IGNORED, int,
+              "1: controlwords (RPDO or SDO) are ignored: the drive stays in its CiA 402 state"),
     FaultSpec("sensor.stuck", "sensor", SUB_SENSOR_STUCK, int,
               "1: the position value freezes at its current value"),
     FaultSpec("sensor.jump_deg", "sensor", SUB_SENSOR_JUMP_DEG, float,
               "degrees added to the reading (REAL32), held until changed"),
+    FaultSpec("sensor.jump_every", "sensor", SUB_SENSOR_JUMP_EVERY_SYNCS, int,
+              "K: the jump only at every K-th SYNC (2: every other); 0: at every SYNC"),
 )
 
 _BY_NAME = {f.name: f for f in FAULTS}

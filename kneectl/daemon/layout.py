@@ -224,10 +224,22 @@ PARAMS_FIELDS = (
     Field("sensor_offset_rad", F8),  # mounting offset: reading = joint angle + offset
     Field("disagreement_rad", F8),
     Field("disagreement_cycles", I8),  # readings over disagreement_rad in a row that fault
+    # N of M: more than *_in_window_max of the last window_cycles cycles fault (stages.measure)
+    Field("window_cycles", I8),  # M ≤ 62: one int64 of history per rule
+    Field("pdo_missing_in_window_max", I8),
+    Field("disagreement_in_window_max", I8),
+    Field("held_cycles_max", I8),  # torque cycles held in a row allowed
+    Field("held_in_window_max", I8),
+    Field("following_band_nm", F8),  # |0x6077 - the torque sent two periods before| allowed
+    Field("following_cycles", I8),  # that many in a row outside the band fault
+    Field("reversal_nm", F8),  # a torque reversal: from above this to below minus it
+    Field("reversals_in_window_max", I8),  # more than these in window_cycles fault
     Field("tracking_error_rad", F8),
     Field("overruns_in_row", I8),
     Field("state_timeout_cycles", I8),  # the drive must follow a 402 command within these
     Field("stop_duration_s", F8),
+    Field("standstill_rad_s", F8),  # a quick stop's torque goes off below this joint speed
+    Field("torque_free_cycles", I8),  # after the fault's torque off, the drive must be free
     Field("soft_min_rad", F8),
     Field("soft_max_rad", F8),
     Field("approach_speed_rad_s", F8),  # the jog to a gait's entry angle
@@ -280,6 +292,22 @@ MEASUREMENT_FIELDS = (  # written by stages.measure (and the reset command)
     Field("confirmed_disagreement_rad", F8),  # after disagreement_cycles in a row, else 0
     Field("missing_drive", I8),  # cycles in a row without the drive's TPDOs
     Field("missing_sensor", I8),
+    # the N-of-M windows: bit i of *_history is the cycle i cycles ago; *_in_window its count
+    Field("drive_missing_history", I8),
+    Field("drive_missing_in_window", I8),
+    Field("sensor_missing_history", I8),
+    Field("sensor_missing_in_window", I8),
+    Field("disagreement_history", I8),  # a pair of this SYNC over the limit
+    Field("disagreement_in_window", I8),
+    # a torque cycle without this SYNC's angle and velocity, or whose pair disagrees: the
+    # torque is held (stages.control); counted in torque states only
+    Field("stale", B1),
+    Field("held_run", I8),
+    Field("held_history", I8),
+    Field("held_in_window", I8),
+    # torque following: 0x6077 of this SYNC against the torque sent two periods before
+    Field("following_error_nm", F8),
+    Field("following_run", I8),  # cycles in a row outside the band
     Field("encoder_referenced", B1),  # the encoder's offset is set from the sensor
     Field("encoder_offset_rad", F8),
     Field("seen_operational", I8),  # bit 0 drive, bit 1 sensor: heartbeat said OPERATIONAL
@@ -303,6 +331,12 @@ CYCLE_FIELDS = (  # the daemon's state machine (stages.take_command, drive_state
     Field("send_errors", I8),
     Field("saturated_cycles", I8, "saturated_cycles"),
     Field("held_cycles", I8, "held_cycles"),  # torque cycles without this SYNC's readings
+    Field("shutdown_requested", B1),  # SIGTERM: after the motion's smooth stop, shut down
+    Field("fault_phase_cycles", I8),  # state_cycles when the fault's phase began
+    # a drive not torque-free after the fault's torque off (phase 2): the master heartbeat
+    # is withheld, so that its own consumer (0x1016) stops it; cleared by reset
+    Field("master_silent", B1),
+    Field("nmt_command", I8),  # an NMT command for the drive, sent this cycle (0: none)
 )
 
 MOTION_FIELDS = (  # stages.take_command and run_motion
@@ -326,6 +360,15 @@ OUTPUT_FIELDS = (  # stages.drive_state_machine, control, torque_output
     Field("permille", I8),  # what RPDO1 carries
     Field("torque_nm", F8, "torque_nm", _rounded(3)),  # = permille · nm_per_permille
     Field("desired_rad", F8, "desired_deg", _deg(4)),  # x1d with torque on, else the angle
+    # 0, or the first of u, z1, z2, f̂, ‖Ŵ‖ (1-5: stages.NON_FINITE_NAMES) not finite this
+    # cycle: the torque sent is then 0 and the fault non_finite is latched
+    Field("non_finite", I8),
+    Field("permille_before", I8),  # what RPDO1 carried the cycle before (stages.torque_output)
+    # the oscillation watch: the sign of the last torque beyond ±reversal_nm, and the
+    # reversals (a sign change between two such torques) in the window
+    Field("large_sign", I8),
+    Field("reversal_history", I8),
+    Field("reversals_in_window", I8),
 )
 
 TIMING_FIELDS = (  # the schedule (loop.run_loop)

@@ -39,6 +39,7 @@ __all__ = [
     "CHECKS",
     "FAULTS",
     "FAULT_TABLE",
+    "NON_FINITE_NAMES",
     "REASON_KEYS",
     "STARTUP_FAULTS",
     "Check",
@@ -71,6 +72,10 @@ class Fault(IntEnum):
     SENSOR_NMT_STATE = 15
     BUS_SEND_FAILED = 16
     DRIVE_LEFT_OPERATION = 17
+    NON_FINITE = 18
+    TORQUE_HELD = 19
+    TORQUE_FOLLOWING = 20
+    TORQUE_OSCILLATION = 21
     # not the cycle's: found at start-up in the state directory (kneectl/daemon/persist.py)
     UNCLEAN_SHUTDOWN = 64
 
@@ -101,9 +106,17 @@ FAULT_TABLE = (
         "deg",
         "limits.encoder_disagreement_deg",
     ),
-    FaultRow(Fault.DRIVE_PDO_MISSING, "drive PDO missing", "cycles", "limits.pdo_missing_cycles"),
     FaultRow(
-        Fault.SENSOR_PDO_MISSING, "angle sensor PDO missing", "cycles", "limits.pdo_missing_cycles"
+        Fault.DRIVE_PDO_MISSING,
+        "drive PDO missing",
+        "cycles",
+        "limits.pdo_missing_cycles (in a row) / pdo_missing_in_window_max",
+    ),
+    FaultRow(
+        Fault.SENSOR_PDO_MISSING,
+        "angle sensor PDO missing",
+        "cycles",
+        "limits.pdo_missing_cycles (in a row) / pdo_missing_in_window_max",
     ),
     FaultRow(Fault.DRIVE_FAULT, "drive reports a fault (statusword)", "statusword"),
     FaultRow(Fault.DRIVE_EMCY, "drive emergency message", "error code"),
@@ -137,12 +150,33 @@ FAULT_TABLE = (
     FaultRow(Fault.SENSOR_NMT_STATE, "angle sensor left NMT operational", "heartbeat state"),
     FaultRow(Fault.BUS_SEND_FAILED, "sending on the bus failed", "frames"),
     FaultRow(Fault.DRIVE_LEFT_OPERATION, "drive left OPERATION ENABLED on its own", "statusword"),
+    FaultRow(Fault.NON_FINITE, "a controller value is not finite (torque sent: 0)", "quantity"),
+    FaultRow(
+        Fault.TORQUE_HELD,
+        "torque held without fresh readings too often",
+        "cycles",
+        "limits.held_cycles_max (in a row) / held_in_window_max",
+    ),
+    FaultRow(
+        Fault.TORQUE_FOLLOWING,
+        "the drive's torque does not follow the command (0x6077)",
+        "N·m off",
+        "limits.torque_following_band_nm",
+    ),
+    FaultRow(
+        Fault.TORQUE_OSCILLATION,
+        "the torque oscillates (full-scale reversals)",
+        "reversals in the window",
+        "limits.torque_reversals_in_window_max",
+    ),
     FaultRow(
         Fault.UNCLEAN_SHUTDOWN,
         "the last run ended while torque was on (kill -9, crash, power loss)",
         "s of torque on before the last sign of life",
     ),
 )
+# what a non_finite fault's value names (output.non_finite, stages.torque_output)
+NON_FINITE_NAMES = ("", "u", "z1", "z2", "f_hat", "w_norm")
 # code -> (reason, unit of the value, configured limit's name)
 FAULTS: dict[int, tuple[str, str, str]] = {
     row.fault: (row.text, row.unit, row.config_key) for row in FAULT_TABLE
@@ -160,10 +194,13 @@ def describe_fault(
     text = reason
     if code in (Fault.DRIVE_EMCY, Fault.SENSOR_EMCY, Fault.DRIVE_FAULT) and error_code:
         text = f"{reason}: {describe_error_code(error_code)}"
-    elif unit and unit not in ("error code", "statusword", "heartbeat state"):
+    elif unit and unit not in ("error code", "statusword", "heartbeat state", "quantity"):
         text = f"{reason} ({value:.6g} {unit})"
     elif unit == "statusword":
         text = f"{reason} (statusword 0x{int(value):04X})"
+    elif unit == "quantity":
+        name = NON_FINITE_NAMES[int(value)] if 0 < value < len(NON_FINITE_NAMES) else "?"
+        text = f"{reason}: {name}"
     elif unit == "heartbeat state":
         text = f"{reason} (state 0x{int(value):02X})"
     return {
@@ -202,6 +239,10 @@ class Check(IntEnum):
     NO_DRIVE_PDO_YET = 16
     NO_SENSOR_PDO_YET = 17
     STATE_TIMEOUT = 18
+    NON_FINITE = 19
+    HELD = 20
+    TORQUE_FOLLOWING = 21
+    OSCILLATION = 22
 
 
 @dataclass(frozen=True, slots=True)
@@ -221,6 +262,12 @@ I8, F8 = types.int64, types.float64
 
 # The priority order: when two rows trip in one cycle, the upper one is latched.
 CHECKS = (
+    CheckRow(
+        Check.NON_FINITE,
+        Fault.NON_FINITE,
+        CHECKED,
+        "u, z1, z2, f̂ or ‖Ŵ‖ not finite (stages.torque_output sent 0 instead)",
+    ),
     CheckRow(Check.DRIVE_EMCY, Fault.DRIVE_EMCY, CHECKED, "an EMCY from the drive, code not 0"),
     CheckRow(Check.SENSOR_EMCY, Fault.SENSOR_EMCY, CHECKED, "an EMCY from the sensor"),
     CheckRow(
@@ -233,13 +280,15 @@ CHECKS = (
         Check.DRIVE_PDO_MISSING,
         Fault.DRIVE_PDO_MISSING,
         CHECKED,
-        "drive TPDO1 or TPDO2 missing pdo_missing_cycles in a row",
+        "drive TPDO1 or TPDO2 missing pdo_missing_cycles in a row, or in more than "
+        "pdo_missing_in_window_max of the last window_cycles",
     ),
     CheckRow(
         Check.SENSOR_PDO_MISSING,
         Fault.SENSOR_PDO_MISSING,
         CHECKED,
-        "sensor TPDO1 missing pdo_missing_cycles in a row",
+        "sensor TPDO1 missing pdo_missing_cycles in a row, or in more than "
+        "pdo_missing_in_window_max of the last window_cycles",
     ),
     CheckRow(
         Check.DRIVE_HEARTBEAT,
@@ -267,15 +316,47 @@ CHECKS = (
     ),
     CheckRow(Check.OVERRUNS, Fault.LOOP_OVERRUNS, CHECKED, "overruns_in_row overruns in a row"),
     CheckRow(Check.SEND_FAILED, Fault.BUS_SEND_FAILED, CHECKED, "pdo_missing_cycles sends failed"),
-    CheckRow(Check.ANGLE, Fault.ANGLE_LIMIT, CHECKED, "the sensor's angle outside the limits"),
+    CheckRow(
+        Check.ANGLE,
+        Fault.ANGLE_LIMIT,
+        CHECKED,
+        "the sensor's angle, or the motor encoder's once referenced, outside the limits",
+    ),
     CheckRow(Check.VELOCITY, Fault.VELOCITY_LIMIT, CHECKED, "|velocity| above the limit"),
     CheckRow(
         Check.DISAGREEMENT,
         Fault.ENCODER_DISAGREEMENT,
         CHECKED,
-        "sensor and encoder over the limit apart, disagreement_cycles in a row",
+        "sensor and encoder over the limit apart, disagreement_cycles in a row or more than "
+        "disagreement_in_window_max of the last window_cycles (a gap does not end a run)",
     ),
-    CheckRow(Check.TRACKING, Fault.TRACKING_ERROR, TORQUE_STATES, "|z1| above the limit"),
+    CheckRow(
+        Check.HELD,
+        Fault.TORQUE_HELD,
+        TORQUE_STATES,
+        "this cycle's torque held: more than held_cycles_max in a row, or more than "
+        "held_in_window_max of the last window_cycles",
+    ),
+    CheckRow(
+        Check.TORQUE_FOLLOWING,
+        Fault.TORQUE_FOLLOWING,
+        TORQUE_STATES,
+        "this SYNC's 0x6077 off the torque sent two periods before by more than the band, "
+        "torque_following_cycles in a row",
+    ),
+    CheckRow(
+        Check.OSCILLATION,
+        Fault.TORQUE_OSCILLATION,
+        TORQUE_STATES,
+        "more than torque_reversals_in_window_max sign changes between torques beyond "
+        "±torque_reversal_fraction × torque_max_nm in the last window_cycles",
+    ),
+    CheckRow(
+        Check.TRACKING,
+        Fault.TRACKING_ERROR,
+        TORQUE_STATES,
+        "|z1| of the last cycle above the limit",
+    ),
     CheckRow(
         Check.DRIVE_LEFT_OPERATION,
         Fault.DRIVE_LEFT_OPERATION,
@@ -330,22 +411,57 @@ def _put(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
+def _streak_or_window(  # pragma: no cover - jitted
+    rows: np.ndarray,
+    check: int,
+    streak_over: bool,
+    streak: int,
+    streak_limit: int,
+    in_window: int,
+    window_max: int,
+) -> None:
+    """A rule of two parts (BRIEF §4: N in a row, and N of M): the row carries the part that
+    tripped (the streak if both), or the streak."""
+    if not streak_over and in_window > window_max:
+        _put(rows, check, True, in_window, window_max, 0)
+    else:
+        _put(rows, check, streak_over, streak, streak_limit, 0)
+
+
+@njit(cache=True, nogil=True)
 def evaluate_checks(  # pragma: no cover - jitted
-    p: Record, rx: Record, m: Record, c: Record, z1_rad: float, now_ns: int, rows: np.ndarray
+    p: Record, rx: Record, m: Record, c: Record, o: Record, now_ns: int, rows: np.ndarray
 ) -> None:
     """Fill every check's row from this cycle's readings (whether or not it applies now).
 
-    ``p`` params, ``rx`` receive state, ``m`` measurement, ``c`` cycle (kneectl/daemon/
-    layout.py); ``z1_rad`` the controller's last tracking error; values and limits in the
-    unit of the fault's row in FAULT_TABLE."""
+    ``p`` params, ``rx`` receive state, ``m`` measurement, ``c`` cycle, ``o`` the output so
+    far (the last cycle's tracking error, or this cycle's non-finite value) (kneectl/daemon/
+    layout.py); values and limits in the unit of the fault's row in FAULT_TABLE."""
     nan = math.nan
+    _put(rows, Check.NON_FINITE, o.non_finite != 0, o.non_finite, nan, 0)
     _put(rows, Check.DRIVE_EMCY, rx.drive_emcy > 0, rx.drive_emcy, nan, rx.drive_emcy)
     _put(rows, Check.SENSOR_EMCY, rx.sensor_emcy > 0, rx.sensor_emcy, nan, rx.sensor_emcy)
     fault_bit = (m.got & GOT_TPDO1) != 0 and (m.statusword & cia402.SW_FAULT_BIT) != 0
     _put(rows, Check.DRIVE_FAULT_BIT, fault_bit, m.statusword, nan, rx.last_emcy)
     limit = p.pdo_missing_cycles
-    _put(rows, Check.DRIVE_PDO_MISSING, m.missing_drive >= limit, m.missing_drive, limit, 0)
-    _put(rows, Check.SENSOR_PDO_MISSING, m.missing_sensor >= limit, m.missing_sensor, limit, 0)
+    _streak_or_window(
+        rows,
+        Check.DRIVE_PDO_MISSING,
+        m.missing_drive >= limit,
+        m.missing_drive,
+        limit,
+        m.drive_missing_in_window,
+        p.pdo_missing_in_window_max,
+    )
+    _streak_or_window(
+        rows,
+        Check.SENSOR_PDO_MISSING,
+        m.missing_sensor >= limit,
+        m.missing_sensor,
+        limit,
+        m.sensor_missing_in_window,
+        p.pdo_missing_in_window_max,
+    )
     since = now_ns - rx.drive_heartbeat_ns
     lost = p.heartbeat_lost_periods * p.drive_heartbeat_ns
     _put(rows, Check.DRIVE_HEARTBEAT, since > lost, since * 1e-6, lost * 1e-6, 0)
@@ -363,9 +479,13 @@ def evaluate_checks(  # pragma: no cover - jitted
 
     sensor = (m.seen & GOT_SENSOR) != 0  # the motion checks need an angle to judge
     angle = m.angle_rad
-    outside = angle < p.angle_min_rad or angle > p.angle_max_rad
+    outside = sensor and not p.angle_min_rad <= angle <= p.angle_max_rad
+    encoder = m.encoder_angle_rad  # a second opinion, once referenced to the sensor
+    if not outside and m.encoder_referenced:
+        outside = not p.angle_min_rad <= encoder <= p.angle_max_rad
+        angle = encoder
     crossed = p.angle_min_rad if angle < p.angle_min_rad else p.angle_max_rad
-    _put(rows, Check.ANGLE, sensor and outside, math.degrees(angle), math.degrees(crossed), 0)
+    _put(rows, Check.ANGLE, outside, math.degrees(angle), math.degrees(crossed), 0)
     velocity = m.velocity_rad_s
     fast = abs(velocity) > p.velocity_max_rad_s
     top = math.degrees(p.velocity_max_rad_s)
@@ -374,7 +494,22 @@ def evaluate_checks(  # pragma: no cover - jitted
     over = apart > p.disagreement_rad
     most = math.degrees(p.disagreement_rad)
     _put(rows, Check.DISAGREEMENT, sensor and over, math.degrees(apart), most, 0)
-    error = abs(z1_rad)
+    _streak_or_window(
+        rows,
+        Check.HELD,
+        m.held_run > p.held_cycles_max,
+        m.held_run,
+        p.held_cycles_max,
+        m.held_in_window,
+        p.held_in_window_max,
+    )
+    off = m.following_error_nm
+    follows = m.following_run >= p.following_cycles
+    _put(rows, Check.TORQUE_FOLLOWING, follows, off, p.following_band_nm, 0)
+    reversals = o.reversals_in_window
+    most = p.reversals_in_window_max
+    _put(rows, Check.OSCILLATION, reversals > most, reversals, most, 0)
+    error = abs(o.z1_rad)
     most = math.degrees(p.tracking_error_rad)
     _put(rows, Check.TRACKING, error > p.tracking_error_rad, math.degrees(error), most, 0)
     left = (
@@ -405,10 +540,10 @@ def first_tripped(rows: np.ndarray, state: int) -> int:  # pragma: no cover - ji
 
 @njit(cache=True, nogil=True)
 def check_faults(  # pragma: no cover - jitted
-    p: Record, rx: Record, m: Record, c: Record, z1_rad: float, now_ns: int, rows: np.ndarray
+    p: Record, rx: Record, m: Record, c: Record, o: Record, now_ns: int, rows: np.ndarray
 ) -> int:
     """The check to latch this cycle (a Check: its row in ``rows``), or -1: none."""
     if not (ANY_CHECK_STATES >> c.state) & 1:
         return -1
-    evaluate_checks(p, rx, m, c, z1_rad, now_ns, rows)
+    evaluate_checks(p, rx, m, c, o, now_ns, rows)
     return first_tripped(rows, c.state)

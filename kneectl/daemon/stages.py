@@ -1,6 +1,7 @@
 """The stages of the 1 kHz cycle: jitted functions of the cycle's named records.
 
-kneectl/daemon/loop.py calls them in this order, between its schedule and its I/O:
+kneectl/daemon/loop.py calls :func:`take_frame`, then :func:`run_stages` (2-8), then
+:func:`count_cycle` and :func:`publish`, between its schedule and its I/O:
 
 1. :func:`take_frame` for each frame received (PDO values, heartbeats, EMCY into ``rx``);
 2. :func:`measure`: this SYNC's readings (angles, velocity, the drive's state, what is
@@ -11,7 +12,8 @@ kneectl/daemon/loop.py calls them in this order, between its schedule and its I/
    state, and the daemon's state transitions that follow the drive;
 6. :func:`run_motion`: the ends of jogs, gaits and stops;
 7. :func:`control`: one controller step (kneectl/control/kernel.py) when torque is on;
-8. :func:`torque_output`: u → the per mille that RPDO1 carries;
+8. :func:`torque_output`: u → the per mille that RPDO1 carries (0, and FAULT, if anything
+   it comes from is not finite);
 9. :func:`count_cycle` and :func:`publish`: the state event, telemetry and status.
 
 Records (kneectl/daemon/layout.py): ``p`` params, ``rx``, ``m`` measurement, ``c`` cycle,
@@ -40,7 +42,7 @@ from kneectl.bus.frames import (
     frame_u32,
     read_field,
 )
-from kneectl.bus.nmt import STATE_MASK, NmtState
+from kneectl.bus.nmt import STATE_MASK, NmtCommand, NmtState
 from kneectl.control.kernel import (
     I_ANGLE_RAD,
     I_TIME_S,
@@ -79,6 +81,7 @@ from kneectl.daemon.layout import (
     TORQUE_STATE_MASK,
     Command,
     Controller,
+    CycleRecords,
     Event,
     Motion,
     Record,
@@ -88,17 +91,19 @@ from kneectl.daemon.layout import (
     compiler_barrier,
     state_mask,
 )
-from kneectl.daemon.safety import CHECK_FAULTS
+from kneectl.daemon.safety import CHECK_FAULTS, check_faults
 
 __all__ = [
     "control",
     "count_cycle",
     "drive_state_machine",
+    "follow_torque",
     "latch_fault",
     "measure",
     "publish",
     "push_event",
     "run_motion",
+    "run_stages",
     "take_command",
     "take_frame",
     "torque_output",
@@ -254,22 +259,49 @@ def disagreement_rad(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
+def slide(  # pragma: no cover - jitted
+    history: int, count: int, bit: bool, cycles: int
+) -> tuple[int, int]:
+    """One cycle of an N-of-M window: the history (bit i: i cycles ago) with this cycle's
+    bit in and the one ``cycles`` ago out, and the count of bits set in it."""
+    new = 1 if bit else 0
+    gone = (history >> (cycles - 1)) & 1
+    history = ((history << 1) | new) & ((1 << cycles) - 1)
+    return history, count + new - gone
+
+
+@njit(cache=True, nogil=True)
 def measure(p: Record, rx: Record, m: Record, state: int) -> None:  # pragma: no cover
-    """This SYNC's readings into ``m``; a value not received this cycle is held."""
+    """This SYNC's readings into ``m``; a value not received this cycle is held.
+
+    Each rule that a streak alone would let through counts in an N-of-M window too (BRIEF
+    §4): missing PDOs, disagreeing pairs, held torque cycles. PDOs missing every other cycle
+    never make a streak of two, but fill a window (docs/daemon.md)."""
     got = rx.got
     m.got = got
     m.seen = rx.seen
+    cycles = p.window_cycles
+    missing = False
     if got & GOT_SENSOR:
         m.angle_rad = sensor_angle_rad(p, rx.sensor_counts)
         m.missing_sensor = 0
     elif rx.seen & GOT_SENSOR or state != State.STARTING:
         m.missing_sensor += 1
+        missing = True
+    m.sensor_missing_history, m.sensor_missing_in_window = slide(
+        m.sensor_missing_history, m.sensor_missing_in_window, missing, cycles
+    )
     if got & GOT_TPDO2:
         m.velocity_rad_s = rx.velocity * p.velocity_rad_s_per_unit
+    missing = False
     if (got & GOT_DRIVE) == GOT_DRIVE:
         m.missing_drive = 0
     elif rx.seen & GOT_DRIVE or state != State.STARTING:
         m.missing_drive += 1
+        missing = True
+    m.drive_missing_history, m.drive_missing_in_window = slide(
+        m.drive_missing_history, m.drive_missing_in_window, missing, cycles
+    )
     m.statusword = rx.statusword
     m.drive_state = cia402.decode_state(rx.statusword)
     encoder_angle = rx.position * p.encoder_rad_per_count + m.encoder_offset_rad
@@ -282,15 +314,50 @@ def measure(p: Record, rx: Record, m: Record, state: int) -> None:  # pragma: no
     m.disagreement_rad = apart
     # one reading of the pair may be old (udp delivered a TPDO sent before a machine stall
     # into the next window: docs/reliability.md). It faults after disagreement_cycles in a
-    # row; a cycle before that holds the torque (control)
-    m.disagreement_run = m.disagreement_run + 1 if apart > p.disagreement_rad else 0
-    confirmed = m.disagreement_run >= p.disagreement_cycles
-    m.confirmed_disagreement_rad = apart if confirmed else 0.0
+    # row, or more than disagreement_in_window_max in the window; a cycle before that holds
+    # the torque (control). A cycle without the pair (a gap) neither ends the run nor counts
+    over = apart > p.disagreement_rad
+    pair = (got & (GOT_TPDO1 | GOT_SENSOR)) == (GOT_TPDO1 | GOT_SENSOR)
+    if over:
+        m.disagreement_run += 1
+    elif pair:
+        m.disagreement_run = 0
+    m.disagreement_history, m.disagreement_in_window = slide(
+        m.disagreement_history, m.disagreement_in_window, over, cycles
+    )
+    confirmed = (
+        m.disagreement_run >= p.disagreement_cycles
+        or m.disagreement_in_window > p.disagreement_in_window_max
+    )
+    m.confirmed_disagreement_rad = apart if confirmed and over else 0.0
+    # the torque this cycle is held (control) when the controller's inputs are not all of
+    # this SYNC or the pair disagrees; that many in a row, or in the window, fault
+    stale = (got & GOT_CONTROL_INPUTS) != GOT_CONTROL_INPUTS or m.disagreement_run > 0
+    m.stale = stale
+    held = stale and (TORQUE_STATE_MASK >> state) & 1 != 0
+    m.held_run = m.held_run + 1 if held else 0
+    m.held_history, m.held_in_window = slide(m.held_history, m.held_in_window, held, cycles)
     m.torque_actual_nm = rx.torque_permille * p.nm_per_permille
     if rx.drive_nmt == NmtState.OPERATIONAL:
         m.seen_operational |= 1
     if rx.sensor_nmt == NmtState.OPERATIONAL:
         m.seen_operational |= 2
+
+
+@njit(cache=True, nogil=True)
+def follow_torque(p: Record, m: Record, o: Record, state: int) -> None:  # pragma: no cover
+    """Does the drive do what it is told? This SYNC's 0x6077 against the torque RPDO1 carried
+    two periods before (sent after SYNC k-2, applied at SYNC k-1, reported at SYNC k:
+    firmware_sim/cycle.py's order, and the EPOS4's), in torque states, on a fresh TPDO1."""
+    if (TORQUE_STATE_MASK >> state) & 1 == 0:
+        m.following_run = 0
+        m.following_error_nm = 0.0
+        return
+    if (m.got & GOT_TPDO1) == 0:
+        return  # no verdict without this SYNC's reading; the run goes on
+    off = abs(m.torque_actual_nm - o.permille_before * p.nm_per_permille)
+    m.following_error_nm = off
+    m.following_run = m.following_run + 1 if off > p.following_band_nm else 0
 
 
 # --- 3. commands ----------------------------------------------------------------------------
@@ -327,6 +394,23 @@ def _move_to(  # pragma: no cover - jitted
     duration = minimum_jerk_time_s(target_rad - start, speed_rad_s, MIN_MOTION_S)
     write_quintic(ctl.traj, t_s, duration, start, target_rad, 0.0, 0.0)
     mo.target_rad = target_rad
+    mo.end_s = t_s + duration
+
+
+@njit(cache=True, nogil=True)
+def _smooth_stop(  # pragma: no cover - jitted
+    p: Record, c: Record, mo: Record, ctl: Controller, t_s: float
+) -> None:
+    """The ``stop`` run-out: from the desired angle and speed now to rest within
+    stop_duration_s, at an angle inside the soft limits."""
+    c.state = State.STOPPING
+    mo.kind = Motion.NONE
+    x0 = ctl.out[O_X1D]
+    v0 = ctl.out[O_DX1D]
+    duration = p.stop_duration_s
+    target = min(max(x0 + 0.5 * v0 * duration, p.soft_min_rad), p.soft_max_rad)
+    write_quintic(ctl.traj, t_s, duration, x0, target, v0, ctl.out[O_DDX1D])
+    mo.target_rad = target
     mo.end_s = t_s + duration
 
 
@@ -376,16 +460,12 @@ def take_command(  # pragma: no cover - jitted
             c.state = State.RUNNING
             mo.kind = Motion.APPROACH
         elif cmd == Command.STOP:
-            c.state = State.STOPPING
-            mo.kind = Motion.NONE
-            x0 = ctl.out[O_X1D]
-            v0 = ctl.out[O_DX1D]
-            duration = p.stop_duration_s
-            target = min(max(x0 + 0.5 * v0 * duration, p.soft_min_rad), p.soft_max_rad)
-            write_quintic(ctl.traj, t_s, duration, x0, target, v0, ctl.out[O_DDX1D])
-            mo.target_rad = target
-            mo.end_s = t_s + duration
+            _smooth_stop(p, c, mo, ctl, t_s)
         elif cmd == Command.RESET:
+            if c.master_silent:  # the drive was cut off: heartbeat again, back to OPERATIONAL
+                c.master_silent = False
+                c.nmt_command = NmtCommand.START
+                m.seen_operational &= ~1  # its NMT check waits for OPERATIONAL again
             c.state = State.RESETTING
             c.state_cycles = 0
             c.reset_step = 0
@@ -400,11 +480,21 @@ def take_command(  # pragma: no cover - jitted
             rx.sensor_heartbeat_ns = now_ns
             m.missing_drive = 0
             m.missing_sensor = 0
+            m.drive_missing_history = m.drive_missing_in_window = 0
+            m.sensor_missing_history = m.sensor_missing_in_window = 0
+            m.disagreement_history = m.disagreement_in_window = 0
+            m.disagreement_run = 0
+            m.held_history = m.held_in_window = m.held_run = 0
             m.encoder_referenced = False
         elif cmd == Command.SHUTDOWN:
-            c.state = State.SHUTTING_DOWN
-            c.state_cycles = 0
-            mo.kind = Motion.NONE
+            # a motion under way comes to its smooth stop first (run_motion then shuts down)
+            c.shutdown_requested = True
+            if c.state == State.RUNNING:
+                _smooth_stop(p, c, mo, ctl, t_s)
+            elif c.state != State.STOPPING:
+                c.state = State.SHUTTING_DOWN
+                c.state_cycles = 0
+                mo.kind = Motion.NONE
         elif cmd == Command.RESTORE_FAULT:  # latched before a restart (kneectl/daemon/persist.py)
             c.state = State.FAULT
             c.state_cycles = 0
@@ -491,10 +581,17 @@ WALKS: dict[State, Walk] = {
         },
         {cia402.SWITCHED_ON: State.READY},
     ),
-    State.SHUTTING_DOWN: Walk(  # stopped once the drive is out of OPERATION ENABLED
+    State.SHUTTING_DOWN: Walk(  # a quick stop first; stopped once the drive is torque-free
         cia402.CW_SHUTDOWN,
-        {},
-        {ds: State.STOPPED for ds in DRIVE_STATES if ds != cia402.OPERATION_ENABLED},
+        {
+            cia402.OPERATION_ENABLED: cia402.CW_QUICK_STOP,
+            cia402.QUICK_STOP_ACTIVE: cia402.CW_QUICK_STOP,  # until standstill (the machine)
+        },
+        {
+            ds: State.STOPPED
+            for ds in DRIVE_STATES
+            if ds not in (cia402.OPERATION_ENABLED, cia402.QUICK_STOP_ACTIVE)
+        },
     ),
     State.STOPPED: Walk(cia402.CW_SWITCH_ON),
 }
@@ -503,6 +600,16 @@ QUICK_STOP_DONE = state_mask(
     (cia402.QUICK_STOP_ACTIVE, cia402.SWITCH_ON_DISABLED, cia402.FAULT, cia402.NOT_READY)
 )
 QUICK_STOP_MAX_CYCLES = 3  # then torque off whatever the drive says
+# the drive states without torque (the power stage off)
+TORQUE_FREE = state_mask(
+    (
+        cia402.NOT_READY,
+        cia402.SWITCH_ON_DISABLED,
+        cia402.READY_TO_SWITCH_ON,
+        cia402.SWITCHED_ON,
+        cia402.FAULT,
+    )
+)
 
 
 def _tables() -> tuple[np.ndarray, np.ndarray]:
@@ -530,6 +637,17 @@ def hold_here(angle_rad: float, mo: Record, ctl: Controller) -> None:  # pragma:
 
 
 @njit(cache=True, nogil=True)
+def _stopped(p: Record, m: Record, c: Record, ds: int) -> bool:  # pragma: no cover - jitted
+    """May the torque go off now? The drive torque-free already; braking in QUICK STOP
+    ACTIVE until the joint is at rest (below standstill_rad_s) or state_timeout_s has
+    passed; a drive that does not even start the quick stop: after QUICK_STOP_MAX_CYCLES."""
+    if ds == cia402.QUICK_STOP_ACTIVE:
+        resting: bool = abs(m.velocity_rad_s) < p.standstill_rad_s
+        return resting or bool(c.state_cycles >= p.state_timeout_cycles)
+    return bool((QUICK_STOP_DONE >> ds) & 1) or c.state_cycles >= QUICK_STOP_MAX_CYCLES
+
+
+@njit(cache=True, nogil=True)
 def drive_state_machine(  # pragma: no cover - jitted
     p: Record, m: Record, c: Record, mo: Record, o: Record, ctl: Controller
 ) -> None:
@@ -545,12 +663,25 @@ def drive_state_machine(  # pragma: no cover - jitted
         elif next_state == State.READY and (m.seen_operational & 3) != 3:
             next_state = -1  # both nodes OPERATIONAL first
     elif state == State.FAULT:
-        if c.fault_phase == 0 and (
-            (QUICK_STOP_DONE >> ds) & 1 or c.state_cycles >= QUICK_STOP_MAX_CYCLES
-        ):
+        if c.fault_phase == 0 and _stopped(p, m, c, ds):
             c.fault_phase = 1
-        if c.fault_phase == 1:
+            c.fault_phase_cycles = c.state_cycles
+        if c.fault_phase >= 1:
             controlword = cia402.CW_DISABLE_VOLTAGE
+            if c.shutdown_requested:  # SIGTERM during the fault's stop: on out, torque off
+                next_state = State.SHUTTING_DOWN
+        # evidence, not silence: this SYNC's statusword says it still has torque (a drive
+        # that sends nothing, e.g. one sent to PRE-OPERATIONAL, is the PDO checks' case)
+        has_torque = (m.got & GOT_TPDO1) != 0 and (TORQUE_FREE >> ds) & 1 == 0
+        late = c.state_cycles - c.fault_phase_cycles >= p.torque_free_cycles
+        if c.fault_phase == 1 and has_torque and late:
+            # it does not obey: no more master heartbeat (its consumer stops it), NMT stop
+            c.fault_phase = 2
+            c.master_silent = True
+            c.nmt_command = NmtCommand.STOP
+    elif state == State.SHUTTING_DOWN and ds == cia402.QUICK_STOP_ACTIVE:
+        if _stopped(p, m, c, ds):
+            controlword = cia402.CW_DISABLE_VOLTAGE  # at rest (or the time is up): torque off
     elif state == State.RESETTING:
         if c.reset_step < 2:  # bit 7 low, then high: the rising edge
             controlword = cia402.CW_FAULT_RESET if c.reset_step else cia402.CW_DISABLE_VOLTAGE
@@ -563,6 +694,9 @@ def drive_state_machine(  # pragma: no cover - jitted
             next_state = State.STOPPED
     elif state == State.ENABLING and next_state == State.ENABLED:
         hold_here(m.angle_rad, mo, ctl)
+        # the torque watchers start afresh with the torque
+        o.large_sign = o.reversal_history = o.reversals_in_window = 0
+        m.following_run = 0
     o.controlword = controlword
     o.torque_on = bool((TORQUE_STATE_MASK >> state) & 1)
     if next_state >= 0:
@@ -611,7 +745,7 @@ def run_motion(  # pragma: no cover - jitted
         _motion_done(c, mo, ctl, t_s, events)
     if c.state == State.STOPPING and t_s >= mo.end_s:
         write_hold(ctl.traj, mo.target_rad)
-        c.state = State.ENABLED
+        c.state = State.SHUTTING_DOWN if c.shutdown_requested else State.ENABLED
 
 
 # --- 7. control, 8. the torque sent ---------------------------------------------------------
@@ -623,15 +757,18 @@ def control(  # pragma: no cover - jitted
 ) -> None:
     """One controller step on this SYNC's readings only, with torque on.
 
-    In a cycle without them (a PDO missing: the third in a row faults) the last torque is
+    In a cycle without them (``m.stale``; a PDO missing: the third in a row faults, and
+    limits.held_cycles_max in a row or held_in_window_max in the window) the last torque is
     held and nothing adapts: the held angle against a desired angle that moves on is no
     tracking error, and the controller would drive into it (docs/reliability.md: a soak's
     stall). So is a cycle whose two angles disagree (measure): one of them is wrong, and
     which is not known."""
     if o.torque_on and (TORQUE_STATE_MASK >> c.state) & 1:
-        if (m.got & GOT_CONTROL_INPUTS) != GOT_CONTROL_INPUTS or m.disagreement_run > 0:
-            c.held_cycles += 1  # u and z1 stay the last cycle's
+        if m.stale:
+            c.held_cycles += 1  # u stays the last cycle's
             evaluate(ctl.traj, t_s, ctl.out)  # the desired angle in telemetry moves on
+            # the tracking error (eq. 21) from the newest angle, so its check goes on
+            o.z1_rad = m.angle_rad - ctl.out[O_X1D]
         else:
             ctl.inputs[I_TIME_S] = t_s
             ctl.inputs[I_ANGLE_RAD] = m.angle_rad
@@ -652,16 +789,89 @@ def control(  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
-def torque_output(p: Record, o: Record) -> int:  # pragma: no cover - jitted
-    """u → the per mille RPDO1 carries, never above the limits."""
-    permille = round(o.u_nm / p.nm_per_permille)
-    if permille > p.max_permille:
-        permille = p.max_permille
-    elif permille < -p.max_permille:
-        permille = -p.max_permille
+def first_non_finite(o: Record, out: np.ndarray) -> int:  # pragma: no cover - jitted
+    """0, or which of u, z1, z2, f̂, ‖Ŵ‖ is not finite (safety.NON_FINITE_NAMES); the
+    controller's own values count while torque is on (off, u is 0 and they are not used)."""
+    if not math.isfinite(o.u_nm):
+        return 1
+    if o.torque_on:
+        if not math.isfinite(o.z1_rad):
+            return 2
+        if not math.isfinite(out[O_Z2]):
+            return 3
+        if not math.isfinite(out[O_F_HAT]):
+            return 4
+        if not math.isfinite(out[O_W_NORM]):
+            return 5
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def torque_output(p: Record, o: Record, out: np.ndarray) -> int:  # pragma: no cover - jitted
+    """u → the per mille RPDO1 carries, never above the limits; 0 if anything the torque
+    comes from is not finite (``o.non_finite`` says which; BRIEF §4).
+
+    The limit is applied to the float before it becomes an integer: numba's round(nan) is
+    −2⁶³ and round(inf) overflows, so an integer clamp after it would send −max (about
+    −60 N·m) for a NaN."""
+    bad = first_non_finite(o, out)
+    o.non_finite = bad
+    permille = 0
+    if bad == 0:
+        top = float(p.max_permille)
+        x = o.u_nm / p.nm_per_permille
+        x = top if x > top else (-top if x < -top else x)
+        permille = round(x)
+    o.permille_before = o.permille
     o.permille = permille
-    o.torque_nm = permille * p.nm_per_permille
-    return int(permille)
+    o.torque_nm = torque_nm = permille * p.nm_per_permille
+    # the oscillation watch: a sign change between two torques beyond ±reversal_nm
+    reversed_now = False
+    if abs(torque_nm) > p.reversal_nm:
+        sign = 1 if torque_nm > 0 else -1
+        reversed_now = o.large_sign != 0 and sign != o.large_sign
+        o.large_sign = sign
+    o.reversal_history, o.reversals_in_window = slide(
+        o.reversal_history, o.reversals_in_window, reversed_now, p.window_cycles
+    )
+    return permille
+
+
+# --- the stages in order -----------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def run_stages(  # pragma: no cover - jitted
+    p: Record,
+    mb: Record,
+    records: CycleRecords,
+    ctl: Controller,
+    now_ns: int,
+    t_s: float,
+    events: Ring,
+) -> int:
+    """Stages 2-8 of a cycle, on the frames ``take_frame`` left in ``records.rx``: the per
+    mille for RPDO1 (its controlword is ``records.output``'s)."""
+    rx = records.rx[0]
+    m = records.measurement[0]
+    c = records.cycle[0]
+    mo = records.motion[0]
+    o = records.output[0]
+    measure(p, rx, m, c.state)
+    follow_torque(p, m, o, c.state)
+    take_command(p, mb, c, m, rx, mo, ctl, now_ns, t_s, events)
+    check = check_faults(p, rx, m, c, o, now_ns, records.checks)
+    if check >= 0:
+        latch_fault(c, mo, rx, records.checks[check], check, t_s, events)
+    drive_state_machine(p, m, c, mo, o, ctl)
+    run_motion(p, c, mo, ctl, t_s, events)
+    control(m, c, mo, o, ctl, t_s)
+    permille = torque_output(p, o, ctl.out)
+    if o.non_finite != 0:  # finite or fault: 0 goes out with this RPDO1, FAULT from now
+        check = check_faults(p, rx, m, c, o, now_ns, records.checks)
+        if check >= 0:
+            latch_fault(c, mo, rx, records.checks[check], check, t_s, events)
+    return permille
 
 
 # --- 9. bookkeeping ---------------------------------------------------------------------------

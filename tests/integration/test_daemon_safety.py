@@ -27,11 +27,12 @@ from typing import Any
 import pytest
 
 from kneectl.bus import cia402 as C
-from kneectl.config import load_config
+from kneectl.config import load_config, most_lost_cycles
 from tests.busutil import SimProcess, sync_period_s
 from tests.integration.daemon_util import (
     DRIVE_RPDO1,
     DRIVE_TPDO1,
+    MASTER_HEARTBEAT,
     SYNC,
     BusWatch,
     DaemonProcess,
@@ -49,6 +50,8 @@ SENSOR_TPDO1 = 0x182
 # firmware_sim's 0x5F00 sub-indices (firmware_sim/faults.py, docs/firmware_sim.md)
 SILENT, HEARTBEAT_SILENT, DROP_TPDOS, DELAY_US, MALFORMED = 1, 2, 3, 4, 5
 OVER_CURRENT, UNDER_VOLTAGE, DISTURBANCE_NM, SENSOR_STUCK, SENSOR_JUMP_DEG = 6, 7, 8, 9, 10
+DROP_EVERY, SENSOR_JUMP_EVERY, TORQUE_LAG_SYNCS, TORQUE_IGNORED = 11, 12, 13, 14
+CONTROLWORD_IGNORED = 15
 
 SAFE_DRIVE_STATES = (C.QUICK_STOP_ACTIVE, C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON)
 TORQUE_FREE_STATES = (C.SWITCH_ON_DISABLED, C.FAULT, C.READY_TO_SWITCH_ON, C.NOT_READY)
@@ -203,7 +206,8 @@ EXOSKELETON_HEARTBEAT_LIMIT = {
     "limits.heartbeat_lost_periods": SHIPPED.limits.heartbeat_lost_periods
 }
 # a stall of this machine is not what these tests are about (as in the soak, tools/soak.py)
-OVERRUNS_DO_NOT_END_THE_RUN = {"limits.overruns_in_row": 1000}
+# (the most the safety envelope allows: 200 ms of overruns in a row)
+OVERRUNS_DO_NOT_END_THE_RUN = {"limits.overruns_in_row": most_lost_cycles(sync_period_s())}
 
 
 def test_a_latched_fault_survives_sigterm_and_a_restart_until_reset(
@@ -381,6 +385,141 @@ def test_sensor_pdos_missing_below_the_limit_hold_the_torque(rig: Rig) -> None:
     assert changed > len(with_angle) // 4, (changed, len(with_angle))
 
 
+def _exoskeleton(*keys: str) -> dict[str, Any]:
+    """The exoskeleton's N-of-M window and the given rules' N (the others keep the bench
+    profile's, or this machine's stalls trip one of them first)."""
+    return {f"limits.{k}": getattr(SHIPPED.limits, k) for k in ("window_cycles", *keys)}
+
+
+@needs_fast_loop
+@pytest.mark.daemon_edits(_exoskeleton("pdo_missing_in_window_max"))
+def test_pdos_missing_every_other_cycle_fault_within_the_window(rig: Rig) -> None:
+    """An intermittent connector: the sensor's TPDO at every other SYNC only, for ever.
+    Never two in a row (the streak rule alone held the torque on every other cycle for
+    ever); more than N of the last M: FAULT by the (N+1)th missing one, 2(N+1) SYNCs."""
+    n = SHIPPED.limits.pdo_missing_in_window_max
+    rig.enable()
+    status = rig.trip(SENSOR, DROP_EVERY, 2, "sensor_pdo_missing")
+    assert (status["fault"]["value"], status["fault"]["limit_value"]) == (n + 1, n)
+    assert rig.safe_state_syncs() <= 3
+    detection = rig.figures["detection_syncs"]
+    assert detection <= 2 * (n + 1) + 1, detection  # + the SYNC the SDO answer straddled
+    rig.clear_and_reset(SENSOR, DROP_EVERY, 0)
+
+
+@needs_fast_loop
+@pytest.mark.daemon_edits(_exoskeleton("encoder_disagreement_in_window_max"))
+def test_disagreement_every_other_cycle_faults_within_the_window(rig: Rig) -> None:
+    """The sensor 5° off at every other SYNC: never two disagreeing pairs in a row (the
+    streak rule, 2, never trips), more than N of the last M do."""
+    n = SHIPPED.limits.encoder_disagreement_in_window_max
+    rig.enable(hold_deg=20.0)
+    rig.watch.inject(SENSOR, SENSOR_JUMP_EVERY, 2)
+    status = rig.trip(SENSOR, SENSOR_JUMP_DEG, 5.0, "encoder_disagreement")
+    assert 3.0 < status["fault"]["value"] < 7.0
+    assert status["fault"]["limit_value"] == pytest.approx(
+        SHIPPED.limits.encoder_disagreement_deg
+    )
+    assert rig.safe_state_syncs() <= 3
+    detection = rig.figures["detection_syncs"]
+    assert detection <= 2 * (n + 1) + 1, detection
+    rig.watch.inject(SENSOR, SENSOR_JUMP_EVERY, 0)
+    rig.clear_and_reset(SENSOR, SENSOR_JUMP_DEG, 0.0)
+
+
+@needs_fast_loop
+@pytest.mark.parametrize(("sub", "value"), [(TORQUE_IGNORED, 1), (TORQUE_LAG_SYNCS, 200)])
+def test_a_drive_whose_torque_does_not_follow_faults(rig: Rig, sub: int, value: int) -> None:
+    """0x6077 against the torque sent two periods before: a drive that ignores the target
+    torque (or lags it by 200 SYNCs) while a jog asks for more and more of it."""
+    lim = SHIPPED.limits
+    rig.enable()
+    rig.watch.inject(DRIVE, sub, value)
+    rig.mark = rig.watch.mark()
+    assert rig.daemon.command("jog", target_deg=40.0, speed_dps=60.0)["ok"]
+    rig.injected_s = None
+    status = rig.daemon.wait_for(lambda s: s["state"] == "FAULT", 5.0, "FAULT")
+    fault = status["fault"]
+    assert fault["reason"] == "torque_following", fault
+    assert fault["value"] > lim.torque_following_band_nm
+    assert fault["limit_value"] == pytest.approx(lim.torque_following_band_nm)
+    rig.figures["_status"] = fault
+    assert rig.safe_state_syncs() <= 3
+    rig.clear_and_reset(DRIVE, sub, 0)
+
+
+@pytest.mark.daemon_edits(
+    {"daemon.drive_heartbeat_consumer_ms": SHIPPED.daemon.drive_heartbeat_consumer_ms}
+)
+def test_a_drive_that_ignores_the_controlword_is_cut_off_for_its_heartbeat_consumer(
+    rig: Rig,
+) -> None:
+    """In FAULT the drive stays in OPERATION ENABLED whatever it is sent: the daemon stops
+    the master heartbeat and sends it NMT stop. Its consumer (the exoskeleton's 50 ms, not
+    the bench's 200) then stops it within 200 ms of the FAULT: the last heartbeat + 50 ms.
+    (firmware_sim's drive also quick-stops on leaving NMT OPERATIONAL; in STOPPED it sends
+    no PDO and no EMCY, so its state is read after the reset's NMT start.)"""
+    consumer_s = SHIPPED.daemon.drive_heartbeat_consumer_ms * 1e-3
+    rig.enable(hold_deg=30.0)
+    rig.watch.inject(DRIVE, CONTROLWORD_IGNORED, 1)
+    rig.trip(SENSOR, SENSOR_JUMP_DEG, 40.0, "angle_limit")
+    time.sleep(0.5)
+    frames = rig.watch.frames(since=rig.mark)
+    stop_at = next(
+        i
+        for i, f in enumerate(frames)
+        if f.cob_id == DRIVE_RPDO1 and controlword(f) in STOP_CONTROLWORDS
+    )
+    fault_s = frames[stop_at].time_s
+    after = [f for f in frames[stop_at:] if f.cob_id == DRIVE_TPDO1]
+    assert after and all(_state(drive_statusword(f)) == C.OPERATION_ENABLED for f in after[:5])
+    nmt_stop = next(f for f in frames if f.cob_id == 0x000 and f.data[:2] == bytes([0x02, 1]))
+    beats = [f.time_s for f in frames if f.cob_id == MASTER_HEARTBEAT]
+    assert not [t for t in beats if t > nmt_stop.time_s], "the master heartbeat went on"
+    last_beat = max(t for t in beats if t <= nmt_stop.time_s)
+    cut_ms = (nmt_stop.time_s - fault_s) * 1000.0
+    stopped_ms = (last_beat + consumer_s - fault_s) * 1000.0
+    rig.record(cut_off_ms=round(cut_ms, 1), consumer_stops_it_by_ms=round(stopped_ms, 1))
+    assert stopped_ms <= 200.0, (cut_ms, stopped_ms)
+    rig.watch.inject(SENSOR, SENSOR_JUMP_DEG, 0.0)
+    mark = rig.watch.mark()
+    assert rig.daemon.command("reset")["ok"]  # NMT start to the drive, heartbeat again
+    rig.watch.inject(DRIVE, CONTROLWORD_IGNORED, 0)
+    back = rig.watch.recorder.wait_for(lambda f: f.cob_id == DRIVE_TPDO1, 2.0, mark)
+    assert back is not None, "no drive TPDO after the NMT start"
+    assert _state(drive_statusword(back)) in TORQUE_FREE_STATES, hex(drive_statusword(back))
+    assert drive_torque_permille(back) == 0
+    for _ in range(3):  # the first reset ran while the drive still ignored it
+        status = rig.daemon.wait_for(lambda s: s["state"] in ("READY", "FAULT"), 10.0, "reset")
+        if status["state"] == "READY":
+            break
+        rig.daemon.command("reset")
+    assert rig.daemon.status()["state"] == "READY"
+
+
+# the limit cycle of a controller with too much gain and no slew limit (in simulation it
+# chatters between ±60 N·m: tests/kneectl/daemon/test_stages.py)
+HIGH_GAIN = {"controller.c2_nms_per_rad": 3000.0, "controller.torque_slew_nm_per_ms": 120.0}
+
+
+@needs_fast_loop
+@pytest.mark.daemon_edits(HIGH_GAIN)
+def test_a_torque_that_oscillates_faults(rig: Rig) -> None:
+    assert rig.daemon.command("enable")["ok"]
+    rig.mark = rig.watch.mark()
+    status = rig.daemon.wait_for(
+        lambda s: s["state"] == "FAULT" or s["state"] == "ENABLED", 5.0, "ENABLED or FAULT"
+    )
+    if status["state"] == "ENABLED":  # holding still can be quiet: a jog excites it
+        assert rig.daemon.command("jog", target_deg=30.0, speed_dps=60.0)["ok"]
+        status = rig.daemon.wait_for(lambda s: s["state"] == "FAULT", 5.0, "FAULT")
+    fault = status["fault"]
+    assert fault["reason"] == "torque_oscillation", fault
+    assert fault["value"] > SHIPPED.limits.torque_reversals_in_window_max
+    rig.figures["_status"] = fault
+    assert rig.safe_state_syncs() <= 3
+
+
 @pytest.mark.daemon_edits(EXOSKELETON_PDO_LIMIT)
 def test_malformed_drive_pdo_counts_as_missing(rig: Rig) -> None:
     rig.enable()
@@ -426,7 +565,14 @@ NMT_ENTER_PRE_OPERATIONAL, NMT_START, NMT_PRE_OPERATIONAL_STATE = 0x80, 0x01, 0x
 
 # A node sent to PRE-OPERATIONAL stops its PDOs at once but tells its state only with its
 # next heartbeat (10 ms): with PDO missing at 25 cycles the margin would be a VM stall.
-NMT_BEFORE_PDO_MISSING = {"limits.pdo_missing_cycles": 100}
+# (and the sensor's missing angle holds the torque: the held rules get the same margin)
+_MOST = most_lost_cycles(sync_period_s())
+NMT_BEFORE_PDO_MISSING = {
+    "limits.pdo_missing_cycles": min(100, _MOST),
+    "limits.held_cycles_max": min(100, _MOST) - 1,
+    "limits.pdo_missing_in_window_max": min(62, _MOST) - 1,
+    "limits.held_in_window_max": min(62, _MOST) - 1,
+}
 
 
 def _nmt(rig: Rig, command: int, node: int) -> None:

@@ -53,7 +53,8 @@ def healthy(rig: Rig, state: State) -> None:
     m["got"] = m["seen"] = GOT_ALL
     m["statusword"] = 0x0237
     m["drive_state"] = cia402.OPERATION_ENABLED
-    m["angle_rad"] = math.radians(30)
+    m["angle_rad"] = m["encoder_angle_rad"] = math.radians(30)
+    m["encoder_referenced"] = True
     m["seen_operational"] = 3
     c["state"] = state
     c["state_cycles"] = 0
@@ -86,8 +87,19 @@ def _heartbeat(rig: Rig, node: str) -> None:
     rig.rx[f"{node}_heartbeat_ns"] = NOW - lost - 1_000_000  # 1 ms too long
 
 
+def _held(rig: Rig) -> None:
+    rig.m["stale"] = True
+    rig.m["held_run"] = rig.p["held_cycles_max"] + 1
+
+
+def _following(rig: Rig) -> None:
+    rig.m["following_run"] = rig.p["following_cycles"]
+    rig.m["following_error_nm"] = 7.0
+
+
 # a reading that trips each check (and writes no field another one writes differently)
 TRIP: dict[Check, Callable[[Rig], None]] = {
+    Check.NON_FINITE: lambda r: r.o.__setitem__("non_finite", 3),  # z2
     Check.DRIVE_EMCY: lambda r: r.rx.__setitem__("drive_emcy", 0x2310),
     Check.SENSOR_EMCY: lambda r: r.rx.__setitem__("sensor_emcy", 0x7300),
     Check.DRIVE_FAULT_BIT: lambda r: r.m.__setitem__("statusword", 0x0218),
@@ -105,6 +117,11 @@ TRIP: dict[Check, Callable[[Rig], None]] = {
     Check.VELOCITY: lambda r: r.m.__setitem__("velocity_rad_s", math.radians(-250)),
     Check.DISAGREEMENT: lambda r: r.m.__setitem__("confirmed_disagreement_rad", math.radians(4)),
     Check.TRACKING: lambda r: None,  # z1, see z1_of
+    Check.HELD: lambda r: _held(r),
+    Check.TORQUE_FOLLOWING: lambda r: _following(r),
+    Check.OSCILLATION: lambda r: r.o.__setitem__(
+        "reversals_in_window", r.p["reversals_in_window_max"] + 1
+    ),
     Check.DRIVE_LEFT_OPERATION: _left_operation,
     Check.NO_DRIVE_PDO_YET: lambda r: _late(r, never=GOT_TPDO1),
     Check.NO_SENSOR_PDO_YET: lambda r: _late(r, never=GOT_SENSOR),
@@ -126,6 +143,7 @@ def expected(rig: Rig, check: Check) -> tuple[float, float, int]:
         n: p["heartbeat_lost_periods"] * p[f"{n}_heartbeat_ns"] * 1e-6 for n in ("drive", "sensor")
     }
     return {
+        Check.NON_FINITE: (3, nan, 0),
         Check.DRIVE_EMCY: (0x2310, nan, 0x2310),
         Check.SENSOR_EMCY: (0x7300, nan, 0x7300),
         Check.DRIVE_FAULT_BIT: (0x0218, nan, int(rx["last_emcy"])),
@@ -141,6 +159,9 @@ def expected(rig: Rig, check: Check) -> tuple[float, float, int]:
         Check.VELOCITY: (-250.0, math.degrees(p["velocity_max_rad_s"]), 0),
         Check.DISAGREEMENT: (4.0, math.degrees(p["disagreement_rad"]), 0),
         Check.TRACKING: (11.0, math.degrees(p["tracking_error_rad"]), 0),
+        Check.HELD: (p["held_cycles_max"] + 1, p["held_cycles_max"], 0),
+        Check.TORQUE_FOLLOWING: (7.0, p["following_band_nm"], 0),
+        Check.OSCILLATION: (p["reversals_in_window_max"] + 1, p["reversals_in_window_max"], 0),
         Check.DRIVE_LEFT_OPERATION: (int(m["statusword"]), nan, int(rx["last_emcy"])),
         Check.NO_DRIVE_PDO_YET: (int(c["state_cycles"]), timeout_cycles(rig), 0),
         Check.NO_SENSOR_PDO_YET: (int(c["state_cycles"]), timeout_cycles(rig), 0),
@@ -161,7 +182,8 @@ def z1_of(checks: set[Check]) -> float:
 
 
 def run_checks(rig: Rig, z1_rad: float = 0.0) -> int:
-    return int(check_faults(rig.p, rig.rx, rig.m, rig.c, z1_rad, NOW, rig.records.checks))
+    rig.o["z1_rad"] = z1_rad  # the last cycle's tracking error
+    return int(check_faults(rig.p, rig.rx, rig.m, rig.c, rig.o, NOW, rig.records.checks))
 
 
 def tripped_rows(rig: Rig) -> set[Check]:
@@ -229,7 +251,13 @@ def test_healthy_readings_trip_nothing_in_any_state(cfg: Config) -> None:
 PAIRS = list(itertools.combinations(ORDER, 2))  # (upper, lower) in priority order
 EXCLUSIVE = {
     (upper, lower)
-    for upper in (Check.TRACKING, Check.DRIVE_LEFT_OPERATION)
+    for upper in (
+        Check.HELD,
+        Check.TORQUE_FOLLOWING,
+        Check.OSCILLATION,
+        Check.TRACKING,
+        Check.DRIVE_LEFT_OPERATION,
+    )
     for lower in (Check.NO_DRIVE_PDO_YET, Check.NO_SENSOR_PDO_YET, Check.STATE_TIMEOUT)
 }  # torque states against the states that wait for the drive: never checked in one state
 
@@ -282,21 +310,32 @@ def reference(rig: Rig, z1_rad: float) -> dict[Check, bool]:
     sensor = bool(m["seen"] & GOT_SENSOR)
     hb = lim.heartbeat_lost_periods * 1_000_000
     return {
+        Check.NON_FINITE: rig.o["non_finite"] != 0,
         Check.DRIVE_EMCY: rx["drive_emcy"] > 0,
         Check.SENSOR_EMCY: rx["sensor_emcy"] > 0,
         Check.DRIVE_FAULT_BIT: bool(m["got"] & GOT_TPDO1) and bool(m["statusword"] & 0x0008),
-        Check.DRIVE_PDO_MISSING: m["missing_drive"] >= lim.pdo_missing_cycles,
-        Check.SENSOR_PDO_MISSING: m["missing_sensor"] >= lim.pdo_missing_cycles,
+        Check.DRIVE_PDO_MISSING: m["missing_drive"] >= lim.pdo_missing_cycles
+        or m["drive_missing_in_window"] > lim.pdo_missing_in_window_max,
+        Check.SENSOR_PDO_MISSING: m["missing_sensor"] >= lim.pdo_missing_cycles
+        or m["sensor_missing_in_window"] > lim.pdo_missing_in_window_max,
         Check.DRIVE_HEARTBEAT: NOW - rx["drive_heartbeat_ns"] > hb * dm.drive_heartbeat_ms,
         Check.SENSOR_HEARTBEAT: NOW - rx["sensor_heartbeat_ns"] > hb * dm.sensor_heartbeat_ms,
         Check.DRIVE_NMT: bool(m["seen_operational"] & 1) and rx["drive_nmt"] != 0x05,
         Check.SENSOR_NMT: bool(m["seen_operational"] & 2) and rx["sensor_nmt"] != 0x05,
         Check.OVERRUNS: c["overrun_streak"] >= lim.overruns_in_row,
         Check.SEND_FAILED: c["send_errors"] >= lim.pdo_missing_cycles,
-        Check.ANGLE: sensor and not p["angle_min_rad"] <= angle <= p["angle_max_rad"],
+        Check.ANGLE: (sensor and not p["angle_min_rad"] <= angle <= p["angle_max_rad"])
+        or (
+            bool(m["encoder_referenced"])
+            and not p["angle_min_rad"] <= m["encoder_angle_rad"] <= p["angle_max_rad"]
+        ),
         Check.VELOCITY: sensor and abs(m["velocity_rad_s"]) > p["velocity_max_rad_s"],
         Check.DISAGREEMENT: sensor and m["confirmed_disagreement_rad"] > p["disagreement_rad"],
         Check.TRACKING: abs(z1_rad) > p["tracking_error_rad"],
+        Check.HELD: m["held_run"] > lim.held_cycles_max
+        or m["held_in_window"] > lim.held_in_window_max,
+        Check.TORQUE_FOLLOWING: m["following_run"] >= lim.torque_following_cycles,
+        Check.OSCILLATION: rig.o["reversals_in_window"] > lim.torque_reversals_in_window_max,
         Check.DRIVE_LEFT_OPERATION: c["state_cycles"] > 2
         and bool(m["got"] & GOT_TPDO1)
         and cia402.decode_state(int(m["statusword"])) != cia402.OPERATION_ENABLED,
@@ -318,6 +357,7 @@ def readings(draw: Any, cfg: Config) -> dict[str, Any]:
     hb_ns = lim.heartbeat_lost_periods * dm.drive_heartbeat_ms * 1_000_000
     codes = st.sampled_from([-1, 0, 0x2310, 0x8130]) | st.integers(-1, 0xFFFF)
     counts = st.integers(0, 3 * max(lim.pdo_missing_cycles, lim.overruns_in_row))
+    windows = st.integers(0, lim.window_cycles)
     return {
         "state": draw(st.sampled_from(list(State))),
         "state_cycles": draw(st.sampled_from([0, 2, 3]) | st.integers(0, 4 * timeout)),
@@ -341,6 +381,16 @@ def readings(draw: Any, cfg: Config) -> dict[str, Any]:
         "angle_deg": draw(_near(lim.angle_max_deg, 20) | _near(lim.angle_min_deg, 20)),
         "velocity_dps": draw(_near(lim.velocity_max_dps, 50) | _near(-lim.velocity_max_dps, 50)),
         "apart_deg": draw(st.just(0.0) | _near(lim.encoder_disagreement_deg, 2)),
+        "missing_drive_in_window": draw(windows),
+        "missing_sensor_in_window": draw(windows),
+        "held_run": draw(st.integers(0, 2 * lim.held_cycles_max + 2)),
+        "held_in_window": draw(windows),
+        "encoder_referenced": draw(st.booleans()),
+        "encoder_deg": draw(_near(lim.angle_max_deg, 20) | _near(lim.angle_min_deg, 20)),
+        "following_run": draw(st.integers(0, 2 * lim.torque_following_cycles)),
+        "following_error_nm": draw(st.floats(0, 20)),
+        "reversals": draw(st.integers(0, 2 * lim.torque_reversals_in_window_max)),
+        "non_finite": draw(st.sampled_from([0, 0, 0, 1, 2, 3, 4, 5])),
         "z1_deg": draw(_near(lim.tracking_error_deg, 5) | _near(-lim.tracking_error_deg, 5)),
     }
 
@@ -360,6 +410,15 @@ def _apply(rig: Rig, r: dict[str, Any]) -> None:
     m["angle_rad"] = math.radians(r["angle_deg"])
     m["velocity_rad_s"] = math.radians(r["velocity_dps"])
     m["confirmed_disagreement_rad"] = math.radians(r["apart_deg"])
+    rig.o["non_finite"] = r["non_finite"]
+    m["following_run"], m["following_error_nm"] = r["following_run"], r["following_error_nm"]
+    rig.o["reversals_in_window"] = r["reversals"]
+    m["drive_missing_in_window"] = r["missing_drive_in_window"]
+    m["sensor_missing_in_window"] = r["missing_sensor_in_window"]
+    m["held_run"], m["held_in_window"] = r["held_run"], r["held_in_window"]
+    m["stale"] = r["held_run"] > 0
+    m["encoder_referenced"] = r["encoder_referenced"]
+    m["encoder_angle_rad"] = math.radians(r["encoder_deg"])
 
 
 CFG = load_config()
@@ -372,7 +431,8 @@ def test_random_readings_trip_the_rules_and_latch_the_first_that_applies(r: dict
     _apply(rig, r)
     z1_rad = math.radians(r["z1_deg"])
     rules = reference(rig, z1_rad)
-    evaluate_checks(rig.p, rig.rx, rig.m, rig.c, z1_rad, NOW, rig.records.checks)
+    rig.o["z1_rad"] = z1_rad
+    evaluate_checks(rig.p, rig.rx, rig.m, rig.c, rig.o, NOW, rig.records.checks)
     assert {c for c in Check if rig.records.checks[c]["tripped"]} == {
         c for c, t in rules.items() if t
     }
@@ -391,7 +451,7 @@ def _motion(
     rig: Rig, angle_rad: float, velocity_rad_s: float, apart_rad: float
 ) -> tuple[int, float]:
     healthy(rig, State.ENABLED)
-    rig.m["angle_rad"] = angle_rad
+    rig.m["angle_rad"] = rig.m["encoder_angle_rad"] = angle_rad
     rig.m["velocity_rad_s"] = velocity_rad_s
     rig.m["confirmed_disagreement_rad"] = apart_rad
     check = run_checks(rig)
@@ -414,6 +474,41 @@ def test_motion_checks_in_their_order(cfg: Config) -> None:
     assert code == Fault.ENCODER_DISAGREEMENT and value == pytest.approx(3.1)
 
 
+def test_the_encoder_angle_is_checked_against_the_angle_limits_too(cfg: Config) -> None:
+    rig = Rig(cfg)
+    healthy(rig, State.RUNNING)
+    rig.m["encoder_angle_rad"] = math.radians(67)  # the sensor says 30°
+    assert run_checks(rig) == Check.ANGLE
+    assert rig.records.checks[Check.ANGLE]["value"] == pytest.approx(67)
+    rig.m["encoder_referenced"] = False  # not yet a second opinion
+    assert run_checks(rig) == -1
+
+
+@pytest.mark.parametrize(
+    ("check", "run", "window"),
+    [
+        (Check.DRIVE_PDO_MISSING, "missing_drive", "drive_missing_in_window"),
+        (Check.SENSOR_PDO_MISSING, "missing_sensor", "sensor_missing_in_window"),
+        (Check.HELD, "held_run", "held_in_window"),
+    ],
+)
+def test_the_window_part_of_a_rule_carries_its_count_and_its_n(
+    cfg: Config, check: Check, run: str, window: str
+) -> None:
+    lim = cfg.limits
+    n = lim.held_in_window_max if check == Check.HELD else lim.pdo_missing_in_window_max
+    rig = Rig(cfg)
+    healthy(rig, State.RUNNING)
+    rig.m[run] = 1  # no streak
+    rig.m["stale"] = True
+    rig.m[window] = n
+    assert run_checks(rig) == -1  # at most N
+    rig.m[window] = n + 1
+    assert run_checks(rig) == check
+    row = rig.records.checks[check]
+    assert (row["value"], row["limit"]) == (n + 1, n)
+
+
 def test_fault_descriptions_name_reason_value_and_meaning() -> None:
     d = describe_fault(Fault.DRIVE_EMCY, 0x2310, 0x2310)
     assert d["reason"] == "drive_emcy" and d["code"] == "0x2310"
@@ -424,3 +519,5 @@ def test_fault_descriptions_name_reason_value_and_meaning() -> None:
     d = describe_fault(Fault.ANGLE_LIMIT, 70.2, 0, 65.0)
     assert (d["limit"], d["limit_value"]) == ("limits.angle_min/max_deg", 65.0)
     assert describe_fault(Fault.DRIVE_NMT_STATE, 0x7F, 0)["limit_value"] is None
+    d = describe_fault(Fault.NON_FINITE, 4, 0)
+    assert d["reason"] == "non_finite" and str(d["text"]).endswith(": f_hat")

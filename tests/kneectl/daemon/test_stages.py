@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from kneectl.bus import cia402
 from kneectl.bus.frames import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE
 from kneectl.config import Config, load_config
-from kneectl.control.kernel import O_DX1D, O_U, O_X1D, O_Z1
+from kneectl.control.kernel import O_DX1D, O_U, O_X1D, O_Z1, S_INITIALISED, S_U_PREV, S_X2D
 from kneectl.control.trajectory import GAIT, HOLD, QUINTIC
 from kneectl.daemon import stages
 from kneectl.daemon.layout import (
@@ -242,6 +242,85 @@ def test_a_disagreement_is_confirmed_after_its_cycles_in_a_row(rig: Rig) -> None
     assert m["disagreement_run"] == 0 and m["confirmed_disagreement_rad"] == 0.0
 
 
+def test_a_gap_does_not_end_a_disagreement(rig: Rig) -> None:
+    p, m = rig.p, rig.m
+    _readings(rig, GOT_ALL, 0, 0)
+    stages.measure(p, rig.rx, m, int(State.ENABLED))  # referenced at 0
+    off = round(1.5 * p["disagreement_rad"] / p["encoder_rad_per_count"])
+    _readings(rig, GOT_ALL, 0, off)
+    stages.measure(p, rig.rx, m, int(State.ENABLED))
+    _readings(rig, GOT_TPDO1 | GOT_TPDO2, 0, off)  # no sensor PDO: no pair, no verdict
+    stages.measure(p, rig.rx, m, int(State.ENABLED))
+    assert m["disagreement_run"] == 1 and m["stale"]
+    _readings(rig, GOT_ALL, 0, off)
+    stages.measure(p, rig.rx, m, int(State.ENABLED))
+    assert m["disagreement_run"] == 2 and m["confirmed_disagreement_rad"] > 0
+
+
+def _every_other(rig: Rig, cycles: int, bad: int) -> list[tuple[int, int]]:
+    """measure over ``cycles`` RUNNING cycles, only ``bad`` PDOs in every other one: the
+    drive's missing count in the window and its streak, by cycle."""
+    counts = []
+    for i in range(cycles):
+        _readings(rig, bad if i % 2 else GOT_ALL, 0, 0)
+        stages.measure(rig.p, rig.rx, rig.m, int(State.RUNNING))
+        counts.append((int(rig.m["drive_missing_in_window"]), int(rig.m["missing_drive"])))
+    return counts
+
+
+def test_pdos_missing_every_other_cycle_fill_the_window_and_never_a_streak(rig: Rig) -> None:
+    p, m = rig.p, rig.m
+    cycles, n = int(p["window_cycles"]), int(p["pdo_missing_in_window_max"])
+    counts = _every_other(rig, 2 * cycles, GOT_SENSOR | GOT_TPDO2)
+    assert max(streak for _count, streak in counts) == 1  # the streak never grows
+    assert counts[2 * n + 1][0] == n + 1  # more than N after 2N + 2 cycles
+    assert counts[-1][0] == cycles // 2  # half the window, for ever
+    # the held torque counts the same way (the velocity is in TPDO2: here it comes)
+    assert m["held_in_window"] == 0
+    rig2 = Rig(rig.cfg)
+    _every_other(rig2, 2 * cycles, GOT_TPDO1 | GOT_TPDO2)  # no angle
+    assert rig2.m["held_in_window"] == cycles // 2 and rig2.m["held_run"] <= 1
+    assert rig2.m["sensor_missing_in_window"] == cycles // 2
+
+
+def test_disagreeing_pairs_every_other_cycle_are_confirmed_by_the_window(rig: Rig) -> None:
+    p, m = rig.p, rig.m
+    _readings(rig, GOT_ALL, 0, 0)
+    stages.measure(p, rig.rx, m, int(State.RUNNING))  # referenced at 0
+    off = round(1.5 * p["disagreement_rad"] / p["encoder_rad_per_count"])
+    n = int(p["disagreement_in_window_max"])
+    confirmed = []
+    for i in range(4 * n):
+        _readings(rig, GOT_ALL, 0, off if i % 2 else 0)
+        stages.measure(p, rig.rx, m, int(State.RUNNING))
+        confirmed.append(m["confirmed_disagreement_rad"] > 0)
+        assert m["disagreement_run"] <= 1
+    assert confirmed.index(True) == 2 * (n + 1) - 1  # the (N+1)th disagreeing pair
+
+
+def test_held_cycles_count_in_torque_states_only(rig: Rig) -> None:
+    for state in State:
+        r = Rig(rig.cfg)
+        _readings(r, GOT_TPDO1 | GOT_TPDO2, 0, 0)
+        stages.measure(r.p, r.rx, r.m, int(state))
+        torque = state in (State.ENABLED, State.RUNNING, State.STOPPING)
+        assert (r.m["held_run"], r.m["held_in_window"]) == ((1, 1) if torque else (0, 0))
+
+
+def test_a_window_forgets_what_is_older_than_its_cycles() -> None:
+    history, count = 0, 0
+    for _ in range(5):
+        history, count = stages.slide(history, count, True, 8)
+    for _ in range(7):
+        history, count = stages.slide(history, count, False, 8)
+    assert count == 1 and history == 0b1000_0000
+    history, count = stages.slide(history, count, False, 8)
+    assert (history, count) == (0, 0)
+    for _ in range(100):
+        history, count = stages.slide(history, count, True, 62)
+    assert count == 62 and history == (1 << 62) - 1
+
+
 def test_measure_notes_each_node_once_operational(rig: Rig) -> None:
     rig.rx["drive_nmt"] = 0x05
     stages.measure(rig.p, rig.rx, rig.m, int(State.STARTING))
@@ -303,7 +382,11 @@ def test_every_command_in_every_state(cfg: Config, cmd: Command, state: State) -
     accepted = state in ALLOWED_IN.get(cmd, ())
     assert rig.mb["ack_seq"] == 1 and rig.c["last_seq"] == 1
     assert rig.mb["result"] == (RESULT_ACCEPTED if accepted else RESULT_REFUSED_STATE)
-    if accepted:
+    if accepted and cmd == Command.SHUTDOWN and state in (State.RUNNING, State.STOPPING):
+        # a motion comes to its smooth stop first; run_motion shuts down at its end
+        assert (rig.c["state"], rig.mo["kind"]) == (State.STOPPING, Motion.NONE)
+        assert rig.c["shutdown_requested"]
+    elif accepted:
         assert (rig.c["state"], rig.mo["kind"]) == AFTER[cmd]
     else:
         assert (rig.c, rig.mo) == (before_cycle, before_motion)  # nothing else changed
@@ -404,6 +487,13 @@ def test_reset_clears_the_latch_and_restarts_the_watchers(rig: Rig) -> None:
     c["overrun_streak"] = 9
     rx["drive_emcy"], rx["sensor_emcy"] = 0x2310, 0x7300
     m["missing_drive"], m["missing_sensor"], m["encoder_referenced"] = 5, 6, True
+    windows = [
+        f"{rule}_{part}"
+        for rule in ("drive_missing", "sensor_missing", "disagreement", "held")
+        for part in ("history", "in_window")
+    ] + ["held_run", "disagreement_run"]
+    for name in windows:
+        m[name] = 7
     assert _command(rig, Command.RESET) == RESULT_ACCEPTED
     assert (c["state"], c["reset_step"], c["fault_code"], c["fault_error_code"]) == (
         State.RESETTING,
@@ -414,6 +504,7 @@ def test_reset_clears_the_latch_and_restarts_the_watchers(rig: Rig) -> None:
     assert (rx["drive_emcy"], rx["sensor_emcy"]) == (-1, -1)
     assert (rx["drive_heartbeat_ns"], rx["sensor_heartbeat_ns"]) == (77, 77)
     assert (m["missing_drive"], m["missing_sensor"], m["encoder_referenced"]) == (0, 0, False)
+    assert all(m[name] == 0 for name in windows)  # the N-of-M windows start empty
     assert c["overrun_streak"] == 0
 
 
@@ -456,7 +547,7 @@ def _walk(rig: Rig, state: State, drive_state: int, **cycle: int) -> tuple[int, 
         (State.STOPPING, OE, 0x0F, State.STOPPING),
         (State.DISABLING, OE, 0x07, State.DISABLING),
         (State.DISABLING, SO, 0x07, State.READY),
-        (State.SHUTTING_DOWN, OE, 0x06, State.SHUTTING_DOWN),
+        (State.SHUTTING_DOWN, OE, 0x02, State.SHUTTING_DOWN),  # a quick stop first
         (State.SHUTTING_DOWN, RTSO, 0x06, State.STOPPED),
     ],
 )
@@ -497,6 +588,81 @@ def test_fault_quick_stops_then_takes_the_voltage_away(rig: Rig) -> None:
     assert _walk(rig, State.FAULT, OE, state_cycles=3)[0] == 0x00  # and stays off
     # a drive that never reports the quick stop: torque off after 3 cycles all the same
     assert _walk(rig, State.FAULT, OE, fault_phase=0, state_cycles=3)[0] == 0x00
+
+
+def test_a_fault_keeps_braking_until_the_joint_is_at_rest_or_the_time_is_up(rig: Rig) -> None:
+    """QUICK STOP ACTIVE is the drive braking: the torque goes off at standstill, not at
+    once (the leg is not dropped while it moves), and after state_timeout_s at the latest."""
+    rest = rig.p["standstill_rad_s"]
+    timeout = int(rig.p["state_timeout_cycles"])
+    rig.m["velocity_rad_s"] = 10 * rest  # still moving
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=2)[0] == 0x02
+    assert rig.c["fault_phase"] == 0
+    rig.m["velocity_rad_s"] = 0.5 * rest
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=3)[0] == 0x00
+    rig.m["velocity_rad_s"] = 10 * rest  # never comes to rest: the bound
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=timeout - 1)[0] == 0x02
+    assert _walk(rig, State.FAULT, QSA, fault_phase=0, state_cycles=timeout)[0] == 0x00
+
+
+def test_a_drive_still_enabled_after_the_torque_off_is_cut_off_then_restarted_on_reset(
+    rig: Rig,
+) -> None:
+    """A drive that ignores the controlword: N cycles after disable voltage it is still in
+    OPERATION ENABLED; the master heartbeat is withheld (its 0x1016 consumer stops it) and
+    NMT stop is sent. A reset gives it the heartbeat again and NMT start."""
+    n = int(rig.p["torque_free_cycles"])
+    rig.m["got"] = GOT_ALL  # its statusword of this SYNC
+    _walk(rig, State.FAULT, OE, fault_phase=0, state_cycles=3)  # torque off: phase 1
+    assert rig.c["fault_phase"] == 1 and rig.c["fault_phase_cycles"] == 3
+    _walk(rig, State.FAULT, OE, state_cycles=3 + n - 1)
+    assert rig.c["fault_phase"] == 1 and not rig.c["master_silent"]
+    assert _walk(rig, State.FAULT, OE, state_cycles=3 + n)[0] == 0x00
+    assert rig.c["fault_phase"] == 2 and rig.c["master_silent"]
+    assert rig.c["nmt_command"] == 0x02  # NMT stop
+    # a drive that sends no statusword (sent to PRE-OPERATIONAL, say): no evidence, no cut
+    r0 = Rig(rig.cfg)
+    r0.m["got"] = GOT_SENSOR
+    _walk(r0, State.FAULT, OE, fault_phase=0, state_cycles=3)
+    _walk(r0, State.FAULT, OE, state_cycles=3 + n)
+    assert r0.c["fault_phase"] == 1 and not r0.c["master_silent"]
+    # a drive that obeys is torque-free by then: nothing of this
+    r = Rig(rig.cfg)
+    r.m["got"] = GOT_ALL
+    _walk(r, State.FAULT, OE, fault_phase=0, state_cycles=3)
+    _walk(r, State.FAULT, SOD, state_cycles=3 + n)
+    assert r.c["fault_phase"] == 1 and not r.c["master_silent"] and r.c["nmt_command"] == 0
+    rig.c["nmt_command"] = 0  # sent (loop.run_loop)
+    rig.m["seen_operational"] = 3
+    assert _command(rig, Command.RESET) == RESULT_ACCEPTED
+    assert not rig.c["master_silent"] and rig.c["nmt_command"] == 0x01  # NMT start
+    assert rig.m["seen_operational"] == 2  # the drive's NMT check re-arms when it is back
+
+
+def test_sigterm_in_a_gait_runs_the_stop_then_quick_stops_then_takes_the_torque_off(
+    rig: Rig,
+) -> None:
+    rig.c["state"] = State.RUNNING
+    rig.mo["kind"] = Motion.GAIT
+    rig.ctl.out[O_X1D] = math.radians(30)
+    rig.ctl.out[O_DX1D] = math.radians(100)  # swinging
+    assert _command(rig, Command.SHUTDOWN) == RESULT_ACCEPTED
+    assert rig.c["state"] == State.STOPPING and rig.c["shutdown_requested"]
+    end_s = float(rig.mo["end_s"])
+    assert end_s == pytest.approx(1.0 + rig.p["stop_duration_s"])
+    assert rig.p["soft_min_rad"] <= rig.mo["target_rad"] <= rig.p["soft_max_rad"]
+    stages.run_motion(rig.p, rig.c, rig.mo, rig.ctl, end_s - 0.01, rig.events)
+    assert rig.c["state"] == State.STOPPING  # the run-out goes on with torque
+    stages.run_motion(rig.p, rig.c, rig.mo, rig.ctl, end_s, rig.events)
+    assert rig.c["state"] == State.SHUTTING_DOWN  # at rest: now the shutdown
+    rig.m["velocity_rad_s"] = 0.0
+    assert _walk(rig, State.SHUTTING_DOWN, OE, state_cycles=0)[0] == 0x02  # quick stop
+    rig.m["velocity_rad_s"] = 10 * rig.p["standstill_rad_s"]
+    assert _walk(rig, State.SHUTTING_DOWN, QSA, state_cycles=1)[0] == 0x02  # braking
+    rig.m["velocity_rad_s"] = 0.0
+    assert _walk(rig, State.SHUTTING_DOWN, QSA, state_cycles=2)[0] == 0x00  # at rest: off
+    _walk(rig, State.SHUTTING_DOWN, cia402.SWITCH_ON_DISABLED, state_cycles=3)
+    assert rig.c["state"] == State.STOPPED
 
 
 def test_reset_makes_the_rising_edge_then_walks_to_switched_on(rig: Rig) -> None:
@@ -574,6 +740,10 @@ def _control(rig: Rig, state: State, got: int, t_s: float = 0.01) -> None:
     rig.c["state"] = state
     rig.o["torque_on"] = state in (State.ENABLED, State.RUNNING, State.STOPPING)
     rig.m["got"] = got
+    # what measure decides: this SYNC's angle and velocity not both in, or a disagreement
+    rig.m["stale"] = (got & (GOT_SENSOR | GOT_TPDO2)) != GOT_SENSOR | GOT_TPDO2 or bool(
+        rig.m["disagreement_run"] > 0
+    )
     stages.control(rig.m, rig.c, rig.mo, rig.o, rig.ctl, t_s)
 
 
@@ -586,6 +756,8 @@ def test_control_steps_on_this_syncs_readings_and_holds_without_them(rig: Rig) -
     rig.m["angle_rad"] = 0.5
     _control(rig, State.ENABLED, GOT_TPDO1 | GOT_TPDO2)  # no angle this SYNC
     assert rig.o["u_nm"] == u and rig.c["held_cycles"] == 1
+    # the tracking error goes on from the newest angle (the check must see a stall grow)
+    assert rig.o["z1_rad"] == pytest.approx(0.5 - rig.ctl.out[O_X1D])
     rig.m["disagreement_run"] = 1  # the two angles disagree: which is wrong is not known
     _control(rig, State.ENABLED, GOT_ALL)
     assert rig.o["u_nm"] == u and rig.c["held_cycles"] == 2
@@ -603,7 +775,7 @@ def test_control_records_saturation_and_the_gaits_tracking(rig: Rig) -> None:
 
 @pytest.mark.parametrize(
     ("u_nm", "expected"),
-    [(0.0, 0), (0.25, 0), (-0.74, -1), (1e9, None), (-1e9, None)],
+    [(0.0, 0), (0.25, 0), (-0.74, -1), (1e9, None), (-1e9, None), (1e300, None)],
 )
 def test_torque_output_rounds_to_per_mille_and_never_exceeds_the_limit(
     rig: Rig, u_nm: float, expected: int | None
@@ -611,11 +783,83 @@ def test_torque_output_rounds_to_per_mille_and_never_exceeds_the_limit(
     p = rig.p
     per_pm = p["nm_per_permille"]
     rig.o["u_nm"] = u_nm * per_pm if abs(u_nm) < 1e6 else u_nm
-    permille = stages.torque_output(p, rig.o)
+    permille = stages.torque_output(p, rig.o, rig.ctl.out)
     top = int(p["max_permille"])
     assert permille == (expected if expected is not None else top * np.sign(u_nm))
     assert abs(permille) <= top and abs(rig.o["torque_nm"]) <= rig.cfg.limits.torque_max_nm
     assert rig.o["permille"] == permille and rig.o["torque_nm"] == permille * per_pm
+    assert rig.o["non_finite"] == 0
+
+
+@pytest.mark.parametrize("u_nm", [math.nan, math.inf, -math.inf])
+def test_a_torque_that_is_not_finite_is_sent_as_0(rig: Rig, u_nm: float) -> None:
+    """numba's round(nan) is -2**63: clamped after the rounding it was -max (about -60 N·m)."""
+    rig.o["u_nm"] = u_nm
+    assert stages.torque_output(rig.p, rig.o, rig.ctl.out) == 0
+    assert (rig.o["permille"], rig.o["torque_nm"], rig.o["non_finite"]) == (0, 0.0, 1)
+
+
+def _nan_in(rig: Rig, where: str, value: float) -> None:
+    if where == "angle":
+        rig.m["angle_rad"] = value
+    elif where == "velocity":
+        rig.m["velocity_rad_s"] = value
+    elif where == "time":
+        rig.ctl.traj[:] = value  # the desired trajectory
+    elif where == "filter_state":
+        rig.ctl.filter_state[S_X2D] = value
+        rig.ctl.filter_state[S_INITIALISED] = 1.0
+    elif where == "weights":
+        rig.ctl.w[:] = value
+    elif where == "torque_before":  # the slew limit's reference
+        rig.ctl.filter_state[S_U_PREV] = value
+
+
+NON_FINITE_INPUTS = ["angle", "velocity", "time", "filter_state", "weights", "torque_before"]
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("where", NON_FINITE_INPUTS)
+def test_a_value_not_finite_anywhere_in_the_controller_sends_0(
+    rig: Rig, where: str, value: float
+) -> None:
+    rig.m["angle_rad"] = 0.3
+    _nan_in(rig, where, value)
+    _control(rig, State.ENABLED, GOT_ALL)
+    permille = stages.torque_output(rig.p, rig.o, rig.ctl.out)
+    assert permille == 0 and rig.o["torque_nm"] == 0.0
+    assert rig.o["non_finite"] != 0, (where, rig.o["u_nm"], rig.ctl.out)
+
+
+def _fresh_readings(rig: Rig, now_ns: int, counts: int = 0) -> None:
+    """This SYNC's three PDOs and live heartbeats, of a drive in OPERATION ENABLED."""
+    rx = rig.rx
+    _readings(rig, GOT_ALL, counts, 0)
+    rx["drive_heartbeat_ns"] = rx["sensor_heartbeat_ns"] = now_ns
+    rx["drive_nmt"] = rx["sensor_nmt"] = 0x05
+
+
+def test_a_nan_in_the_controllers_state_sends_0_and_faults_in_the_same_cycle(rig: Rig) -> None:
+    """The cycle's stages in their order (stages.run_stages, what loop.run_loop calls)."""
+    now = 10**9
+    rig.c["state"] = State.ENABLED
+    rig.c["state_cycles"] = 10
+    _fresh_readings(rig, now)
+    permille = stages.run_stages(rig.p, rig.mb, rig.records, rig.ctl, now, 0.01, rig.events)
+    assert rig.c["state"] == State.ENABLED and rig.o["non_finite"] == 0  # healthy first
+    rig.ctl.w[:] = math.nan  # the learned weights
+    _fresh_readings(rig, now)
+    permille = stages.run_stages(rig.p, rig.mb, rig.records, rig.ctl, now, 0.011, rig.events)
+    assert permille == 0 and rig.o["permille"] == 0
+    assert rig.c["state"] == State.FAULT and rig.c["fault_code"] == Fault.NON_FINITE
+    assert rig.c["fault_value"] == 1  # u (from f̂, the weights' sum: NaN too) the first named
+    (event,) = rig.event_rows(Event.FAULT)
+    assert event["a"] == Fault.NON_FINITE
+    # the next cycle: quick stop, torque off, and 0 still
+    _fresh_readings(rig, now)
+    permille = stages.run_stages(rig.p, rig.mb, rig.records, rig.ctl, now, 0.012, rig.events)
+    assert permille == 0 and not rig.o["torque_on"]
+    assert rig.o["controlword"] == cia402.CW_QUICK_STOP
 
 
 # --- bookkeeping, telemetry, status -------------------------------------------------------------
@@ -760,3 +1004,85 @@ def test_the_status_reply_has_the_keys_it_always_had() -> None:
         "saturated_cycles", "held_cycles", "uptime_s", "loop_time_s", "bus", "version",
     }  # fmt: skip
     assert not keys & service_keys
+
+
+# --- the torque watchers: following (0x6077) and oscillation ------------------------------------
+
+
+def test_torque_following_compares_0x6077_with_the_torque_sent_two_periods_before(
+    rig: Rig,
+) -> None:
+    p, m, o = rig.p, rig.m, rig.o
+    per_pm = p["nm_per_permille"]
+    sent = []
+    for k in range(8):  # what RPDO1 carried, cycle by cycle
+        o["u_nm"] = (100 + 50 * k) * per_pm
+        o["torque_on"] = True
+        sent.append(stages.torque_output(p, o, rig.ctl.out))
+        if k >= 1:  # at cycle k + 1, the drive reports what was sent at k - 1
+            m["got"] = GOT_ALL
+            m["torque_actual_nm"] = sent[k - 1] * per_pm
+            stages.follow_torque(p, m, o, int(State.RUNNING))
+            assert m["following_error_nm"] == pytest.approx(0.0, abs=1e-9), k
+    # a drive that ignores the command: off by more than the band, K cycles in a row
+    band, k_cycles = p["following_band_nm"], int(p["following_cycles"])
+    for i in range(k_cycles):
+        m["torque_actual_nm"] = o["permille_before"] * per_pm + band + 1.0
+        stages.follow_torque(p, m, o, int(State.RUNNING))
+        assert m["following_run"] == i + 1
+    m["got"] = GOT_SENSOR  # no TPDO1 this SYNC: no verdict, the run goes on
+    stages.follow_torque(p, m, o, int(State.RUNNING))
+    assert m["following_run"] == k_cycles
+    stages.follow_torque(p, m, o, int(State.READY))  # no torque, nothing to follow
+    assert m["following_run"] == 0
+
+
+def _reversals(rig: Rig, torques_nm: np.ndarray) -> list[int]:
+    counts = []
+    for u in torques_nm:
+        rig.o["u_nm"] = u
+        stages.torque_output(rig.p, rig.o, rig.ctl.out)
+        counts.append(int(rig.o["reversals_in_window"]))
+    return counts
+
+
+def test_full_scale_reversals_are_counted_in_the_window_and_small_ones_not(rig: Rig) -> None:
+    big = 0.9 * rig.cfg.limits.torque_max_nm
+    counts = _reversals(rig, np.array([big, -big] * 10))
+    assert counts[:4] == [0, 1, 2, 3] and max(counts) == 19
+    small = 0.3 * rig.cfg.limits.torque_max_nm  # below the fraction: a gait's, not a swing
+    rig2 = Rig(rig.cfg)
+    assert max(_reversals(rig2, np.array([small, -small] * 10))) == 0
+    # forgotten after the window
+    assert _reversals(rig, np.zeros(int(rig.p["window_cycles"])))[-1] == 0
+
+
+def test_a_high_gain_limit_cycle_trips_the_oscillation_watch_and_the_shipped_gait_not(
+    cfg: Config,
+) -> None:
+    """The controller in closed loop with the leg (kneectl simulate, one period of bus
+    delay): c2 = 3000 N·m·s/rad without the slew limit chatters between ±60 N·m; its torque,
+    sent as the daemon sends it, trips the watch. The shipped gains' gait does not."""
+    from kneectl.config import SOURCE_TREE_CONFIG, edited_yaml, parse_config
+    from kneectl.daemon.safety import Check, evaluate_checks
+    from kneectl.simulate import run_simulation
+
+    high = parse_config(
+        edited_yaml(
+            SOURCE_TREE_CONFIG,
+            {"controller.c2_nms_per_rad": 3000.0, "controller.torque_slew_nm_per_ms": 120.0},
+        )
+    )
+    most = cfg.limits.torque_reversals_in_window_max
+    for config, trips in ((high, True), (cfg, False)):
+        torque = run_simulation(config, cycles=2, speed_kph=1.0, subject="A").column("torque_nm")
+        rig = Rig(cfg)
+        counts = _reversals(rig, torque)
+        assert (max(counts) > most) == trips, max(counts)
+        if trips:  # the cycle after the (N+1)th reversal in the window: its row trips
+            first = next(i for i, n in enumerate(counts) if n > most)
+            rig = Rig(cfg)
+            _reversals(rig, torque[: first + 1])
+            rig.c["state"] = State.RUNNING
+            evaluate_checks(rig.p, rig.rx, rig.m, rig.c, rig.o, 0, rig.records.checks)
+            assert rig.records.checks[Check.OSCILLATION]["tripped"]
