@@ -1,8 +1,9 @@
 """The control socket: a Unix stream socket, JSON lines, many clients, one thread.
 
 A client that sends garbage gets an error reply per line; one that floods is answered at
-the rate the daemon chooses, read no faster than it is answered (a bounded input buffer),
-and cut off when its unread replies pile up; one that hangs up mid-line is forgotten; one
+the rate the daemon chooses, read no faster than it is answered (a bounded input buffer, and
+no more of its lines read or served while OUTPUT_HIGH_WATER of replies wait), and cut off when
+its replies wait OUTPUT_STALL_S without a byte taken; one that hangs up mid-line is forgotten; one
 that leaves half a line for ``partial_line_s`` or says nothing for ``idle_s`` is cut off.
 At most ``max_clients`` at once: the next one gets a ``busy`` reply and is closed. When
 the process runs out of file descriptors (EMFILE, ENFILE) the listener is left alone for a
@@ -32,6 +33,10 @@ from kneectl.daemon.protocol import MAX_LINE_BYTES, reply_error
 __all__ = ["ControlServer", "Peer", "SocketInUseError"]
 
 MAX_PENDING_OUTPUT = 256 * 1024  # a client that does not read its replies is cut off
+# replies waiting to be sent: no more of the client's lines are read or served until they
+# have gone (a client that reads slowly is slowed down, not cut off)
+OUTPUT_HIGH_WATER = 64 * 1024
+OUTPUT_STALL_S = 2.0  # replies waiting that long without a byte taken: the client is cut off
 MAX_REQUESTS_PER_TICK = 64  # per client and poll; the rest waits in the kernel buffer
 MAX_INPUT_BYTES = 4 * MAX_LINE_BYTES  # read no more of a client than this ahead of its replies
 MAX_CLIENTS = 16
@@ -87,6 +92,7 @@ class _Client:
         "inbuf",
         "last_request_s",
         "outbuf",
+        "output_stalled_since_s",
         "partial_since_s",
         "peer",
         "sock",
@@ -97,6 +103,7 @@ class _Client:
         self.peer = peer
         self.inbuf = bytearray()
         self.outbuf = bytearray()
+        self.output_stalled_since_s: float | None = None  # replies wait, none taken since
         self.discarding = False  # inside a line that was too long: drop up to its newline
         self.last_request_s = now_s
         self.partial_since_s: float | None = None  # when the unfinished line in inbuf began
@@ -204,12 +211,17 @@ class ControlServer:
                 self._read(client)
             if events & selectors.EVENT_WRITE and client.sock.fileno() in self.clients:
                 self._flush(client)
+                if client.sock.fileno() in self.clients and self._may_serve(client):
+                    self._serve_lines(client)  # the lines that waited for the replies to go
 
     def _reap(self, now: float) -> None:
         """Cut off the clients that left half a line too long, or have gone idle."""
         for client in list(self.clients.values()):
             begun = client.partial_since_s
-            if begun is not None and now - begun > self.partial_line_s:
+            stalled = client.output_stalled_since_s
+            if stalled is not None and now - stalled > OUTPUT_STALL_S:
+                self._goodbye(client, "not_reading", f"replies not read for {OUTPUT_STALL_S:g} s")
+            elif begun is not None and now - begun > self.partial_line_s:
                 self._goodbye(client, "timeout", f"a line unfinished for {self.partial_line_s:g} s")
             elif now - client.last_request_s > self.idle_s:
                 self._goodbye(client, "idle", f"no request for {self.idle_s:g} s")
@@ -295,7 +307,7 @@ class ControlServer:
         """Answer the complete lines in the client's buffer, at most MAX_REQUESTS_PER_TICK
         now (the rest on the next poll: one client cannot keep the others waiting)."""
         served = 0
-        while served < MAX_REQUESTS_PER_TICK:
+        while served < MAX_REQUESTS_PER_TICK and len(client.outbuf) < OUTPUT_HIGH_WATER:
             newline = client.inbuf.find(b"\n")
             if newline < 0:
                 if len(client.inbuf) > MAX_LINE_BYTES and not client.discarding:
@@ -344,13 +356,32 @@ class ControlServer:
             try:
                 sent = client.sock.send(client.outbuf)
                 del client.outbuf[:sent]
+                if sent:
+                    client.output_stalled_since_s = None
             except (BlockingIOError, InterruptedError):
                 pass
             except OSError:
                 self._drop(client)
                 return
-        events = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.outbuf else 0)
-        self.selector.modify(client.sock, events, client)
+        if not client.outbuf:
+            client.output_stalled_since_s = None
+        elif client.output_stalled_since_s is None:
+            client.output_stalled_since_s = time.monotonic()
+        self.selector.modify(client.sock, self._interest(client), client)
+
+    @staticmethod
+    def _may_serve(client: _Client) -> bool:
+        return len(client.outbuf) < OUTPUT_HIGH_WATER and b"\n" in client.inbuf
+
+    def _interest(self, client: _Client) -> int:
+        """Read while there is room for input and the replies are not backed up; write while
+        replies wait, or lines wait for their turn (a writable socket wakes the loop for them)."""
+        events = 0
+        if len(client.inbuf) < MAX_INPUT_BYTES and len(client.outbuf) < OUTPUT_HIGH_WATER:
+            events |= selectors.EVENT_READ
+        if client.outbuf or self._may_serve(client):
+            events |= selectors.EVENT_WRITE
+        return events or selectors.EVENT_READ
 
     def close(self) -> None:
         self.on_close = None  # the daemon is stopping: its own shutdown ends any motion
