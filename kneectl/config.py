@@ -323,7 +323,7 @@ class DriveConfig:
 
     motor_rated_torque_nm: float = required(gt(0))  # 0x6076
     max_torque_permille: int = required(between(1, 32767))  # 0x6072
-    gear_ratio: float = required(gt(0))
+    gear_ratio: float = required(between(1, 1000))  # motor turns per joint turn
     gear_efficiency: float = required(between(0.01, 1.0))
     encoder_counts_per_turn: int = required(ge(1))  # motor shaft, quadrature counts
     motor_rotor_inertia_kgm2: float = required(ge(0))
