@@ -146,3 +146,7 @@ daemon:                         # kneectl run (docs/daemon.md)
   gait_approach_speed_dps: 20.0 # the jog to the gait's start angle
   max_gait_cycles: 1000
   watchdog_stale_s: 0.05
+
+telemetry:                      # one file and sidecar per trial (docs/trials.md)
+  max_total_mb: 2000            # the telemetry directory: the oldest trials go first
+  subject: ""                   # the wearer's label, written into each trial's sidecar

@@ -410,6 +410,14 @@ class DaemonConfig:
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
+class TelemetryConfig:
+    """Trials on disk (kneectl/daemon/telemetry.py, docs/trials.md)."""
+
+    max_total_mb: float = required(between(0.1, 1e7))  # the telemetry directory, all of it
+    subject: str = required()  # the wearer's label in each trial's sidecar ("" for none)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
 class SimulatorConfig:
     """``firmware-sim``: the simulated drive, sensor and leg on the bus (docs/firmware_sim.md)."""
 
@@ -436,6 +444,7 @@ class Config:
     simulation: SimulationConfig = required()
     simulator: SimulatorConfig = required()
     daemon: DaemonConfig = required()
+    telemetry: TelemetryConfig = required()
 
     def _check(self, path: str) -> None:
         period_s = self.loop.period_s

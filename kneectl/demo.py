@@ -177,13 +177,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print("  " + _torque_figures(telemetry, cfg.loop.period_s, cycle_s))
     if status["fault"]:
         print(f"FAULT: {status['fault']['text']}")
-    print(f"daemon exit status {code}; telemetry {telemetry}")
-    try:
-        import numpy as np
+    from kneectl import trials
 
+    found = trials.list_trials(telemetry.parent)
+    trial = trials.trial_data_path(found[-1].base) if found else None
+    print(f"daemon exit status {code}; telemetry {telemetry}; trial {trial}")
+    try:
         from kneectl.plotting import plot_tracking
 
-        data = np.atleast_1d(np.genfromtxt(telemetry, delimiter=",", names=True))
+        if trial is None:
+            raise RuntimeError("the run has no trial")
+        data = trials.read_trial(trial)
         running = data[data["state"] >= 3]  # ENABLED and after: torque on
         for path in plot_tracking(
             out,

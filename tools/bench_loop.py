@@ -65,6 +65,7 @@ from kneectl.config import (  # noqa: E402
 )
 from kneectl.daemon.service import Daemon  # noqa: E402
 from kneectl.logs import configure_logging  # noqa: E402
+from kneectl.trials import read_run_of  # noqa: E402
 
 
 @njit(cache=True, nogil=True)
@@ -246,7 +247,7 @@ def run_daemon(
             server.join()
             daemon.shutdown()
             elapsed = time.monotonic() - t_run
-    data = np.genfromtxt(daemon.telemetry.path, delimiter=",", names=True)  # type: ignore[union-attr]
+    data = read_run_of(daemon.telemetry.path)  # type: ignore[union-attr]
     t0, t1 = mark["timing"]["time_s"], end["timing"]["time_s"]
     window = data[(data["t_s"] >= t0) & (data["t_s"] <= t1)]
     sync_s = window["t_s"] + window["sync_late_us"] * 1e-6

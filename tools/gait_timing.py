@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from kneectl.bus.timing import cycle_answer_wire_s  # noqa: E402
 from kneectl.config import BENCH_PROFILE, load_config, profile_changes  # noqa: E402
+from kneectl.trials import read_run_of  # noqa: E402
 from tests.busutil import running_firmware_sim, unique_bus_spec  # noqa: E402
 from tests.integration.daemon_util import running_daemon  # noqa: E402
 
@@ -91,7 +92,7 @@ def one_run(
                     fuzz.terminate()
                 output, _ = fuzz.communicate(timeout=120)
                 fuzzed = json.loads(output) if output.strip() else {"total": "stopped early"}
-            data = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
+            data = read_run_of(daemon.telemetry_file())
     walking = data[data["t_s"] >= start_s]
     complete = walking["missing"] == 0
     rx_us = walking["rx_us"][complete]

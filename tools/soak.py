@@ -47,6 +47,7 @@ from kneectl.config import BENCH_PROFILE, edited_yaml  # noqa: E402
 from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.layout import State  # noqa: E402
+from kneectl.trials import list_trials, read_trial  # noqa: E402
 
 RSS_LIMIT_MB = 1.0
 # The bench profile (the machine's stalls, etc/kneectl-bench.yaml): what a soak measures is
@@ -212,18 +213,10 @@ def main() -> int:
                     proc.wait()
             sim_log.close()
             daemon_log.close()
-        telemetry = sorted(tmpdir.glob("kneectl-*.csv"))[-1]
-        with telemetry.open() as f:
-            header = f.readline().strip().split(",")
+        # the trials (every cycle with the torque on; kneectl/trials.py), not the idle heartbeat
+        data = np.concatenate([read_trial(t.base) for t in list_trials(tmpdir)])
         wanted = ("t_s", "state", "z1_deg", "sync_late_us", "missing")
-        # only these columns, with numpy's C parser: an hour is 3.6e6 rows
-        t_s, state, z1_deg, sync_late_us, missing = np.loadtxt(
-            telemetry,
-            delimiter=",",
-            skiprows=1,
-            usecols=[header.index(n) for n in wanted],
-            unpack=True,
-        )
+        t_s, state, z1_deg, sync_late_us, missing = (data[n] for n in wanted)
         rows = len(t_s)
         sync_s = t_s + sync_late_us * 1e-6
         running = state == State.RUNNING

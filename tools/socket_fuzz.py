@@ -35,6 +35,7 @@ from kneectl.config import BENCH_PROFILE  # noqa: E402
 from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.fuzz import requests  # noqa: E402
+from kneectl.trials import read_run_of  # noqa: E402
 
 
 def client_worker(
@@ -169,7 +170,7 @@ def main() -> int:
                 if proc.poll() is None:
                     proc.terminate()
                     proc.wait(10)
-        data = np.genfromtxt(sorted(tmpdir.glob("kneectl-*.csv"))[-1], delimiter=",", names=True)
+        data = read_run_of(sorted(tmpdir.glob("kneectl-*.csv"))[-1])
     quiet = phase_stats(data, t0, t1)
     fuzzed = phase_stats(data, t1, t2)
     print(f"## Control-socket fuzzing: {args.requests} requests from {args.clients} clients\n")

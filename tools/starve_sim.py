@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from kneectl.trials import read_run_of
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
@@ -112,7 +114,7 @@ def one_run(busy: float, seconds: float) -> dict[str, Any]:
             end_s = daemon.status()["loop_time_s"]
             time.sleep(0.5)
             after = daemon.status()
-            data = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
+            data = read_run_of(daemon.telemetry_file())
     starved = data[(data["t_s"] >= start_s + 0.1) & (data["t_s"] < end_s)]
     return {
         "missing": float(np.mean(starved["missing"] > 0)),

@@ -61,7 +61,7 @@ from kneectl.daemon.protocol import (
 )
 from kneectl.daemon.safety import Fault, describe_fault
 from kneectl.daemon.server import ControlServer, Peer, SocketInUseError
-from kneectl.daemon.telemetry import TelemetryWriter, telemetry_path
+from kneectl.daemon.telemetry import TelemetryWriter
 from kneectl.logs import get_logger
 
 __all__ = ["Daemon", "StartupError"]
@@ -184,7 +184,7 @@ class Daemon:
             # cycles but the cycle
             gc.freeze()
             gc.enable()
-            self.telemetry = TelemetryWriter(self.loop, telemetry_path(self.telemetry_dir))
+            self.telemetry = TelemetryWriter(self.loop, self.telemetry_dir, cfg)
             self.telemetry.start()
             self.loop.start()
             rt = self.loop.realtime
@@ -333,7 +333,10 @@ class Daemon:
 
     def _pump_events(self) -> None:
         assert self.loop is not None
-        for row in self.loop.drain_events():
+        rows = self.loop.drain_events()
+        if self.telemetry is not None:
+            self.telemetry.note_events(rows)  # faults, gait cycles: the trials' sidecars
+        for row in rows:
             kind = int(row["kind"])
             t_s = round(float(row["t_s"]), 6)
             a, b, c, d = int(row["a"]), float(row["b"]), int(row["c"]), float(row["d"])
@@ -478,6 +481,7 @@ class Daemon:
                 request.id,
             )
         a0 = a1 = 0.0
+        cycle_s = None
         if request.cmd == "gait":
             # nothing moves for a gait the axis cannot follow (BRIEF §2): its predicted peak
             # torque and knee speed within limit_fraction of the limits
@@ -495,7 +499,7 @@ class Daemon:
                         ),
                     },
                 )
-            a0 = gait_cycle_s(self.cfg.trajectory.gait, float(args["speed_kph"]))
+            a0 = cycle_s = gait_cycle_s(self.cfg.trajectory.gait, float(args["speed_kph"]))
             a1 = float(args["cycles"])
         elif request.cmd == "jog":
             a0 = math.radians(float(args["target_deg"]))
@@ -519,6 +523,8 @@ class Daemon:
         who = {"pid": peer.pid, "uid": peer.uid} if peer is not None else {"pid": None}
         self.log.info("request", cmd=request.cmd, **args, **who)
         if request.cmd in ("gait", "jog"):
+            if self.telemetry is not None:
+                self.telemetry.note_request(request.cmd, dict(args), cycle_s)
             if detach:
                 self.log.warning("motion detached: no lease, it runs to its end", **who)
             else:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from kneectl.daemon.layout import State
+from kneectl.trials import read_run_of
 from tests.busutil import REPO_ROOT, SimProcess, sync_period_s
 from tests.integration.daemon_util import DaemonProcess, needs_fast_loop, running_daemon
 
@@ -62,14 +63,14 @@ def test_five_gait_cycles_track_within_a_degree(firmware_sim: SimProcess, tmp_pa
         assert done["telemetry_drops"] == 0
         telemetry = daemon.telemetry_file()
     assert daemon.exit_code == 0
-    data = np.genfromtxt(telemetry, delimiter=",", names=True)
+    data = read_run_of(telemetry)
     assert np.all(np.diff(data["cycle"]) >= 1)  # every cycle's sample, in order
-    # the record spans the gait, counted in periods: a period the machine stalled the loop
+    # the trial spans the gait, counted in periods: a period the machine stalled the loop
     # past is skipped and counted (loop.py: the cycle number jumps, no sample; CI at load 5:
     # 13 987 samples for 14 000 periods, here at load 4-5 up to 1.1 % skipped); that no
     # sample of a cycle that ran is lost is telemetry_drops == 0 above
-    periods = data["cycle"][-1] - data["cycle"][0] + 1
-    assert periods >= 5 * 2.8 / sync_period_s()
+    span = data["cycle"][data["state"] >= 2]  # ENABLING and after: the trial's rows
+    assert span[-1] - span[0] + 1 >= 5 * 2.8 / sync_period_s()
     ends = [c["loop_time_s"] for c in cycles]
     cycle_s = ends[1] - ends[0]
     stalls = [machine_stall(data, end - cycle_s, end) for end in ends]
@@ -140,7 +141,7 @@ def _stop_latency_ms(daemon: DaemonProcess, before_s: float) -> float:
     telemetry row of the `stop` run-out (STOPPING), in ms: an upper bound of the reaction."""
     daemon.wait_for(lambda s: s["state"] != "RUNNING", 2.0, "the motion to stop")
     time.sleep(1.2)  # the telemetry flushes every 0.5 s
-    data = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
+    data = read_run_of(daemon.telemetry_file())  # the trial in progress: its .npy
     after = data[(data["t_s"] >= before_s) & (data["state"] == State.STOPPING)]
     assert len(after), "no STOPPING row after the client ended"
     return float(after["t_s"][0] - before_s) * 1000.0

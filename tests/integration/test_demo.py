@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_sim.bus import BusSpec
+from kneectl.trials import read_trial
 from tests.busutil import REPO_ROOT
 from tests.integration.daemon_util import needs_fast_loop
 
@@ -54,10 +55,11 @@ def test_demo_walks_its_gait_and_leaves_logs_telemetry_and_figures(
     assert hf is not None and float(hf.group(1)) <= 1.0, text
     assert (out / "daemon.log").stat().st_size > 0
     assert (out / "firmware_sim.log").exists()
-    telemetry = re.search(r"telemetry (\S+\.csv)", text)
-    assert telemetry is not None, text
-    data = np.genfromtxt(telemetry.group(1), delimiter=",", names=True)
+    trial = re.search(r"trial (\S+\.parquet)", text)
+    assert trial is not None, text
+    data = read_trial(Path(trial.group(1)))
     assert len(data) > 2 * 2.5 / 0.001  # two gait cycles of ~2.8 s at 1 kHz, every cycle
+    assert np.all(np.diff(data["cycle"]) >= 1)
     figures = re.findall(r"figure (\S+)", text)
     assert len(figures) == 3, text
     assert all(Path(f).stat().st_size > 0 for f in figures)

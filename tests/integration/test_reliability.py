@@ -22,6 +22,7 @@ import pytest
 from kneectl.bus import cia402 as C
 from kneectl.daemon.cli import daemon_argv
 from kneectl.daemon.telemetry import FLUSH_PERIOD_S
+from kneectl.trials import read_run_of
 from tests.busutil import REPO_ROOT, SimProcess
 from tests.integration.daemon_util import (
     DRIVE_EMCY,
@@ -151,7 +152,7 @@ def _telemetry_reads_back(path: Path) -> int:
     assert all(len(line.split(",")) == width for line in lines[1:]), "a torn line"
     if len(lines) == 1:
         return 0
-    data = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True))
+    data = read_run_of(path)
     assert np.all(np.diff(data["cycle"]) >= 1)
     return len(data)
 

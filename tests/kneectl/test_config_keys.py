@@ -182,6 +182,31 @@ def realtime(cfg: Config) -> Any:
     return (rt.scheduler, rt.cpu, rt.warnings)
 
 
+def trial_files(cfg: Config) -> Any:
+    """A trial of 2 s of torque-on rows (0.3 MB raw) and what of it the writer keeps."""
+    import tempfile
+
+    from kneectl import trials
+    from kneectl.daemon.layout import TELEMETRY, State
+    from kneectl.daemon.telemetry import TelemetryWriter
+
+    rows = np.zeros(2000, TELEMETRY)
+    rows["cycle"] = np.arange(len(rows))
+    rows["state"] = State.ENABLED
+
+    class Loop:
+        def drain_telemetry(self) -> np.ndarray:
+            return rows[:0]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        w = TelemetryWriter(Loop(), Path(tmp), cfg)  # type: ignore[arg-type]
+        w._take(rows)
+        assert w.trial is not None
+        kept = (w.trial.rows, w.trial.info["subject"]["label"])
+        w.close()
+        return (kept, [t.info["rows"] for t in trials.list_trials(Path(tmp))])
+
+
 def watchdog(cfg: Config) -> Any:
     """Whether the daemon sends WATCHDOG=1 when its last good cycle is 60 ms old."""
     from kneectl.bus.native import monotonic_ns
@@ -302,6 +327,8 @@ PROBES: dict[str, Probe | str] = {
     "daemon.gait_approach_speed_dps": params,
     "daemon.max_gait_cycles": requests,
     "daemon.watchdog_stale_s": watchdog,
+    "telemetry.max_total_mb": trial_files,
+    "telemetry.subject": trial_files,
 }
 # another valid value where scaling the shipped one is not (strings, signs, ranges)
 CHANGED: dict[str, Any] = {
@@ -316,6 +343,8 @@ CHANGED: dict[str, Any] = {
     "daemon.max_gait_cycles": 1001,
     "daemon.boot_timeout_s": 0.025,
     "daemon.watchdog_stale_s": 0.07,
+    "telemetry.max_total_mb": 0.2,
+    "telemetry.subject": "S07",
     "plant.subject": "B",
     "plant.subjects": {"A": {"height_m": 1.5, "mass_kg": 50.0}},
     "plant.knee_passive_rest_angle_deg": 12.0,
