@@ -5,26 +5,34 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from kneectl import __version__
 from kneectl.config import ConfigError, load_config
 
 __all__ = ["main"]
 
 EXIT_USAGE = 2
+EXIT_SIGPIPE = 128 + 13  # what a shell reports for a command ended by SIGPIPE
 
 # Modules that add subcommands: each has ``register(subparsers)``; the parser they add sets
 # ``func`` to a callable taking the parsed arguments and returning the exit status.
-COMMAND_MODULES: tuple[str, ...] = ("kneectl.daemon.cli", "kneectl.demo", "kneectl.design.cli")
+COMMAND_MODULES: tuple[str, ...] = (
+    "kneectl.daemon.cli",
+    "kneectl.demo",
+    "kneectl.design.cli",
+    "kneectl.research",
+)
 # The daemon and the commands that talk to it need kneectl.daemon.cli alone: not the other
 # modules' imports (numba, which an operator's `kneectl status` has no cache directory for),
 # nor their time at the daemon's start-up (docs/deployment.md). tests/kneectl/test_cli.py
 # checks that these are the commands kneectl.daemon.cli registers.
 DAEMON_COMMANDS = frozenset(
-    {"run", "status", "enable", "disable", "stop", "reset", "gait", "jog", "plot"}
+    {"run", "status", "enable", "disable", "stop", "reset", "gait", "jog"}
 )
 
 
@@ -246,6 +254,7 @@ def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentP
         prog="kneectl",
         description="Control software of the adaptive knee exoskeleton.",
     )
+    parser.add_argument("--version", action="version", version=f"kneectl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_simulate(sub)
     for name in modules:
@@ -260,6 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         code: int = args.func(args)
+        sys.stdout.flush()  # a closed pipe is found here, not in the interpreter's exit
     except ConfigError as exc:
         print(f"kneectl: config error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -268,6 +278,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # the reader went away (`kneectl status | head -3`): end quietly, and keep Python's
+        # flush of stdout at exit from raising again (the recipe of the signal module's docs)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_SIGPIPE
     return code
 
 

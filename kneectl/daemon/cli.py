@@ -316,33 +316,6 @@ def _cmd_jog(args: argparse.Namespace) -> int:
     return _ended(s, "jog") or (0 if s["state"] == "ENABLED" else EXIT_REFUSED)
 
 
-# --- plot ---------------------------------------------------------------------------------------
-
-
-def _cmd_plot(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from kneectl.plotting import plot_tracking
-
-    path: Path = args.file
-    try:
-        data = np.genfromtxt(path, delimiter=",", names=True)
-    except (OSError, ValueError) as exc:
-        print(f"kneectl plot: cannot read {path}: {exc}", file=sys.stderr)
-        return 2
-    if data.size == 0 or "desired_deg" not in (data.dtype.names or ()):
-        print(f"kneectl plot: {path} is not a kneectl telemetry file", file=sys.stderr)
-        return 2
-    data = np.atleast_1d(data)
-    out = args.out or path.with_suffix("")
-    paths = plot_tracking(
-        out, data["t_s"], data["desired_deg"], data["actual_deg"], data["u_nm"], path.name
-    )
-    for p in paths:
-        print(p)
-    return 0
-
-
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "run",
@@ -407,10 +380,3 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--speed", type=float, metavar="DPS", help="peak speed, °/s")
     p.add_argument("--detach", action="store_true", help=detach_help)
     p.set_defaults(func=_cmd_jog)
-
-    p = sub.add_parser(
-        "plot", help="figures in the style of the paper's Figs. 8-10 from a telemetry file"
-    )
-    p.add_argument("file", type=Path)
-    p.add_argument("--out", type=Path, help="directory for the PNGs (default: next to FILE)")
-    p.set_defaults(func=_cmd_plot)

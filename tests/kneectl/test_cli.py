@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
+from pathlib import Path
 
-from kneectl.cli import DAEMON_COMMANDS, build_parser
+from kneectl import __version__
+from kneectl.cli import DAEMON_COMMANDS, EXIT_SIGPIPE, build_parser
 from tests.busutil import REPO_ROOT
 
 
@@ -32,3 +35,31 @@ def test_status_imports_no_numba() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO_ROOT
     )
     assert proc.stdout.strip().splitlines()[-1] == "False", proc.stdout + proc.stderr
+
+
+def test_version() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "kneectl", "--version"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO_ROOT,
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == f"kneectl {__version__}"
+
+
+def test_a_closed_pipe_ends_quietly(tmp_path: Path) -> None:
+    """`kneectl trials | head -0`: the reader is gone before the first line; no traceback."""
+    r, w = os.pipe()
+    os.close(r)
+    proc = subprocess.run(
+        [sys.executable, "-m", "kneectl", "trials", "--dir", str(tmp_path)],
+        stdout=w,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=60,
+        cwd=REPO_ROOT,
+    )
+    os.close(w)
+    assert proc.returncode == EXIT_SIGPIPE, proc.stderr
+    assert proc.stderr == ""
