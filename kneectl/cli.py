@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "kneectl.demo",
     "kneectl.design.cli",
     "kneectl.research",
+    "kneectl.doctor",
 )
 # The daemon and the commands that talk to it need kneectl.daemon.cli alone: not the other
 # modules' imports (numba, which an operator's `kneectl status` has no cache directory for),
