@@ -8,6 +8,7 @@ both processes stopped again however it ends.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -70,8 +71,9 @@ def _torque_figures(telemetry: Path, period_s: float, cycle_s: float) -> str:
 
     from kneectl.control.metrics import HF_CUTOFF_HZ, torque_hf_rms_nm
     from kneectl.daemon.layout import State
+    from kneectl.trials import read_run_of
 
-    data = np.atleast_1d(np.genfromtxt(telemetry, delimiter=",", names=True))
+    data = read_run_of(telemetry)
     on = data[data["state"] >= State.ENABLED]
     running_t = on["t_s"][on["state"] == State.RUNNING]
     if len(on) < 2 or len(running_t) == 0:
@@ -85,6 +87,65 @@ def _torque_figures(telemetry: Path, period_s: float, cycle_s: float) -> str:
         f"torque after the first cycle: peak {peak:.1f} N·m, above {HF_CUTOFF_HZ:g} Hz "
         f"{hf:.3f} N·m RMS"
     )
+
+
+# the daemon's start-up steps as its log names them, and what the demo shows for each
+STARTUP_STEPS = {
+    "boot-up received": "nodes booted",
+    "identity verified": "identity",
+    "PDO mappings written and read back": "mappings",
+    "drive mode CST, limits and timing set": "drive set up",
+    "control cycle compiled": "cycle compiled",
+    "ready": "READY",
+}
+COMPILING_AFTER = "drive mode CST, limits and timing set"  # the compile follows this step
+
+
+def follow_startup(
+    log: Path, daemon: subprocess.Popen[bytes], timeout_s: float, tty: bool
+) -> list[str]:
+    """The daemon's start-up, step by step from its log: one line per step, and while the
+    control cycle compiles (seconds on a warm cache, a minute on a cold one) its time so far,
+    redrawn in place on a terminal. Returns the steps seen."""
+    seen: list[str] = []
+    start = time.monotonic()
+    offset = 0
+    compiling_since: float | None = None
+    last_shown = -1
+    while time.monotonic() - start < timeout_s and daemon.poll() is None:
+        with contextlib.suppress(OSError):
+            with log.open("rb") as fh:
+                fh.seek(offset)
+                chunk = fh.read()
+            complete = chunk[: chunk.rfind(b"\n") + 1]
+            offset += len(complete)
+            for line in complete.splitlines():
+                try:
+                    event = json.loads(line).get("event")
+                except (ValueError, AttributeError):
+                    continue
+                if event not in STARTUP_STEPS:
+                    continue
+                if compiling_since is not None and tty:
+                    sys.stdout.write("\r\x1b[K")
+                elapsed = time.monotonic() - start
+                print(f"  [{elapsed:5.1f} s] {STARTUP_STEPS[event]}", flush=True)
+                seen.append(event)
+                compiling_since = time.monotonic() if event == COMPILING_AFTER else None
+                if event == "ready":
+                    return seen
+        if compiling_since is not None:
+            shown = int(time.monotonic() - compiling_since)
+            if shown != last_shown:
+                last_shown = shown
+                text = f"  compiling the control cycle (numba) … {shown} s"
+                if tty:
+                    sys.stdout.write("\r\x1b[K" + text)
+                    sys.stdout.flush()
+                elif shown % 10 == 0 and shown:
+                    print(text, flush=True)
+        time.sleep(0.1)
+    return seen
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -131,6 +192,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         daemon_log = out / "daemon.log"
         argv = daemon_argv(source, bus, socket_path, out, Path(tmp) / "state")
         daemon = _spawn(stack, argv, daemon_log)
+        follow_startup(daemon_log, daemon, START_TIMEOUT_S, sys.stdout.isatty())
         client = stack.enter_context(
             connect_when_up(socket_path, daemon, START_TIMEOUT_S, log_path=daemon_log)
         )

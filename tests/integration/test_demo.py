@@ -44,6 +44,7 @@ def test_demo_walks_its_gait_and_leaves_logs_telemetry_and_figures(
     text = proc.stdout + proc.stderr
     assert proc.returncode == 0, text
     assert "daemon READY" in text and "enabled, holding" in text, text
+    assert "] cycle compiled" in text and "] READY" in text, text  # the start-up display
     cycles = re.findall(r"cycle (\d): (\d+\.\d+)°", text)
     assert [c for c, _ in cycles] == ["1", "2"], text
     assert re.search(r"after the first cycle: max \|e\| = \d+\.\d+°", text), text

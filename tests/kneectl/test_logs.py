@@ -69,3 +69,31 @@ def test_the_journal_is_recognised_by_its_device_and_inode(
         monkeypatch.delenv("JOURNAL_STREAM")
         assert not stream_is_journal(stream)
     assert (tmp_path / "stream").read_text().startswith("<3>{")
+
+
+def test_the_daemons_fault_event_reaches_the_journal_at_priority_3(tmp_path: Path) -> None:
+    """The line the daemon writes for a fault the cycle latched (its event ring, drained by
+    Daemon._pump_events) starts with <3>: `journalctl -p err` shows it."""
+    import numpy as np
+
+    from kneectl.bus.spec import BusSpec
+    from kneectl.config import load_config
+    from kneectl.daemon.layout import EVENT, Event
+    from kneectl.daemon.service import Daemon
+
+    events = np.zeros(1, EVENT)
+    events[0] = (1.25, Event.FAULT, 1, 1.2, 0, 1.1)
+
+    class Loop:
+        def drain_events(self) -> np.ndarray:
+            return events
+
+    out = io.StringIO()
+    configure_logging(json_lines=True, stream=out, journal=True)
+    daemon = Daemon(load_config(), BusSpec("virtual", "x"), str(tmp_path / "c.sock"), tmp_path)
+    daemon.loop = Loop()  # type: ignore[assignment]
+    daemon._pump_events()
+    (line,) = lines(out)
+    assert line.startswith("<3>{"), line
+    entry = json.loads(line[3:])
+    assert entry["event"] == "fault" and entry["level"] == "error" and entry["loop_time_s"] == 1.25
