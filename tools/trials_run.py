@@ -61,7 +61,13 @@ def main() -> int:
                 f"trial {i + 1}: gait ended in {done['state']}, fault {done['fault']}",
                 file=sys.stderr,
             )
-            daemon.command("disable" if done["state"] == "ENABLED" else "reset")
+            if done["state"] == "ENABLED":
+                daemon.command("disable")
+            for _ in range(10):  # after a fault: the leg, let go of, comes to rest first
+                if daemon.status()["state"] == "READY":
+                    break
+                time.sleep(2.0)
+                daemon.command("reset")
             daemon.wait_for(lambda s: s["state"] == "READY", 10.0, "READY")
         time.sleep(max(0.0, end - time.monotonic()))
     run_s = time.monotonic() - t_start

@@ -112,7 +112,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"kneectl run: {exc}", file=sys.stderr)
         return 2
     configure_logging(None if args.log_format == "auto" else args.log_format == "json")
-    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir)
+    if args.bus_log is not None:
+        from kneectl.daemon.buslog import BusLogError, check_path
+
+        try:
+            check_path(args.bus_log)
+        except BusLogError as exc:
+            print(f"kneectl run: {exc}", file=sys.stderr)
+            return 2
+    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir, args.bus_log)
     try:
         daemon.start()
     except StartupError as exc:
@@ -333,7 +341,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--socket", help="control socket path (default: config daemon.socket_path)")
     p.add_argument(
         "--telemetry-dir",
-        help="where the run's telemetry CSV goes (default: config daemon.telemetry_dir)",
+        help="where the run's trials go (default: config daemon.telemetry_dir)",
+    )
+    p.add_argument(
+        "--bus-log",
+        type=Path,
+        metavar="FILE",
+        help="every frame on the bus into FILE: .log (candump) or .asc (Vector)",
     )
     p.add_argument(
         "--state-dir",

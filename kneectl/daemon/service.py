@@ -33,6 +33,7 @@ from kneectl.bus.spec import BusSpec, open_bus
 from kneectl.config import Config, DaemonConfig
 from kneectl.control.feasibility import admit_gait
 from kneectl.control.trajectory import gait_cycle_s
+from kneectl.daemon.buslog import BusLog
 from kneectl.daemon.engine import ControlLoop
 from kneectl.daemon.layout import (
     ALLOWED_IN,
@@ -109,6 +110,7 @@ class Daemon:
         socket_path: str,
         telemetry_dir: Path,
         state_dir: Path | None = None,
+        bus_log: Path | None = None,
     ) -> None:
         self.cfg = cfg
         self.bus_spec = bus
@@ -125,6 +127,8 @@ class Daemon:
         self.loop: ControlLoop | None = None
         self.server: ControlServer | None = None
         self.telemetry: TelemetryWriter | None = None
+        self.bus_log_path = bus_log
+        self.bus_log: BusLog | None = None
         self.started_monotonic = time.monotonic()
         self._stop_requested = threading.Event()
         self._last_state = -1
@@ -146,6 +150,12 @@ class Daemon:
             "control socket listening", path=self.socket_path, mode=cfg.daemon.socket_mode
         )
         pending = self._open_state_dir()
+        if self.bus_log_path is not None:  # from the start: bring-up's SDO traffic too
+            try:
+                self.bus_log = BusLog(self.bus_spec, self.bus_log_path)
+            except Exception as exc:  # python-can raises many kinds
+                raise StartupError(f"bus log {self.bus_log_path}: {exc}") from None
+            self.log.info("bus log", path=str(self.bus_log_path))
         errno_ = native.lock_memory()
         refusal = realtime_refusal(cfg.daemon, "mlockall", f"errno {errno_}") if errno_ else None
         if refusal:
@@ -619,6 +629,8 @@ class Daemon:
             self.log.info(
                 "telemetry written", path=str(self.telemetry.path), rows=self.telemetry.rows_written
             )
+        if self.bus_log is not None:
+            self.bus_log.close()
         if self.server is not None:
             self.server.close()
         if self.state is not None:

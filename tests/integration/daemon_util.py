@@ -214,16 +214,21 @@ def running_daemon(
     wait_ready: bool = True,
     state_dir: Path | None = None,
     comes_up_in: str = "READY",
+    args: tuple[str, ...] = (),
 ) -> Iterator[DaemonProcess]:
     """``state_dir``: the fault latch's (default: tmp_path/state, so a second run in the same
-    tmp_path finds the first's fault); ``comes_up_in``: the state start-up must end in."""
+    tmp_path finds the first's fault); ``comes_up_in``: the state start-up must end in;
+    ``args``: added to `kneectl run`'s command line."""
     config = daemon_config(tmp_path, edits)
     socket_path = str(tmp_path / "control.sock")
     telemetry_dir = tmp_path / "telemetry"
     log_path = tmp_path / "daemon.log"
     log = log_path.open("wb")
     proc = subprocess.Popen(
-        daemon_argv(config, spec, socket_path, telemetry_dir, state_dir or tmp_path / "state"),
+        [
+            *daemon_argv(config, spec, socket_path, telemetry_dir, state_dir or tmp_path / "state"),
+            *args,
+        ],
         stdout=log,
         stderr=subprocess.STDOUT,
         cwd=REPO_ROOT,
