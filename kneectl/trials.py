@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import sys
 import time
@@ -255,18 +254,19 @@ def pack_trial(base: Path) -> Path:
         import pyarrow  # noqa: F401
     except ImportError:
         info["format"] = "npy"
-        _write_json(side, info)
+        write_json(side, info)
         return npy
     parquet = base.with_suffix(".parquet")
     write_parquet(parquet, rows, {k: info.get(k) for k in ("trial", "run", "version")})
     info["format"] = "parquet"
     info["bytes"] = parquet.stat().st_size
-    _write_json(side, info)
+    write_json(side, info)
     npy.unlink()
     return parquet
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """``data`` into ``path`` whole or not at all (a temporary file renamed over it)."""
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, default=_json_default) + "\n")
     os.replace(tmp, path)
@@ -275,12 +275,7 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 def _json_default(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
     raise TypeError(f"not JSON: {type(v).__name__}")
-
-
-write_json = _write_json
 
 
 # --- the directory: listing and the disk budget ----------------------------------------------

@@ -166,7 +166,6 @@ class TelemetryWriter:
         self.rows_written = 0
         self.idle_rows_dropped = 0
         self.trial: _Trial | None = None
-        self.trials_done: list[Path] = []
         self.trials_deleted: list[Path] = []
         self._trial_count = 0
         self._closing: list[tuple[float, _Trial]] = []  # ended, waiting for their events
@@ -372,7 +371,6 @@ class TelemetryWriter:
         info["events"] = [e for e in events if e["kind"] != "fault"]
         info["motions"] = _motions(events, requests)
         trials.write_json(trials.sidecar_path(trial.base), info)
-        self.trials_done.append(trial.base)
         # the packed file beside the raw one until it is done: room for it first (Parquet
         # of these integers is a tenth of the raw rows, docs/trials.md; a half is asked)
         if self._fits(trial.path.stat().st_size // 2, also_keep=trial.base):
