@@ -320,12 +320,18 @@ def _cmd_trials(args: argparse.Namespace) -> int:
         worst = max((c["max_abs_error_deg"] for c in cycles), default=None)
         print(
             f"{tr.name}  {info.get('start_utc', '?')}  {info.get('duration_s') or 0:7.1f} s  "
-            f"{tr.bytes / 1e6:6.2f} MB  {info.get('format', '?'):7s}  "
+            f"{tr.bytes / 1e6:6.2f} MB  {_format(info):7s}  "
             f"end: {info.get('end_reason', 'open')}  gaits {len(gaits)} ({len(cycles)} cycles"
             + (f", max |e| {worst:.2f}°" if worst is not None else "")
             + f")  jogs {len(jogs)}  faults {len(info.get('faults', []))}"
         )
     return 0
+
+
+def _format(info: dict[str, Any]) -> str:
+    """parquet; npy once packed without pyarrow; raw while open or being packed (or left by a
+    killed daemon: the next start packs it)."""
+    return str(info["format"]) if "gait_cycles" in info else "raw"
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
