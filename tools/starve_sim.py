@@ -32,11 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from kneectl.trials import read_run_of
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from kneectl.trials import read_run_of  # noqa: E402
 from tests.busutil import running_firmware_sim, unique_bus_spec  # noqa: E402
 from tests.integration.daemon_util import running_daemon  # noqa: E402
 
