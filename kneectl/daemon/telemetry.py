@@ -25,6 +25,7 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -56,6 +57,7 @@ DRAIN_PERIOD_S = 0.05
 FLUSH_PERIOD_S = 0.5
 ROOM_BYTES = 1 << 20  # written between two looks at the directory
 WRITER_NICE = 10
+PACKER_NICE = 19
 IDLE_PERIOD_S = 0.1  # the idle heartbeat: 10 Hz
 FAULT_TAIL_S = 1.0  # a trial keeps the first second of FAULT: the quick stop and the run-out
 EVENT_GRACE_S = 0.5  # a trial's sidecar waits this long for the events of its last rows
@@ -169,7 +171,8 @@ class TelemetryWriter:
         self.trials_deleted: list[Path] = []
         self._trial_count = 0
         self._closing: list[tuple[float, _Trial]] = []  # ended, waiting for their events
-        self._packers: list[subprocess.Popen[bytes]] = []
+        self._packer: subprocess.Popen[bytes] | None = None  # one at a time
+        self._to_pack: list[Path] = []
         self._lock = threading.Lock()  # the events and requests from the service's thread
         self._events: list[dict[str, Any]] = []
         self._requests: list[dict[str, Any]] = []
@@ -358,7 +361,10 @@ class TelemetryWriter:
         for item in due:
             self._closing.remove(item)
             self._finish(item[1])
-        self._packers = [p for p in self._packers if p.poll() is None]
+        if self._packer is not None and self._packer.poll() is not None:
+            self._packer = None
+        if self._packer is None and self._to_pack:
+            self._start_packer()
 
     def _finish(self, trial: _Trial) -> None:
         """The events and requests of the trial's time into its sidecar, then pack it."""
@@ -377,14 +383,20 @@ class TelemetryWriter:
             self._pack([trial.path])
 
     def _pack(self, paths: list[Path]) -> None:
+        """Queued: one packer process at a time takes all that waits (trials that end every
+        second, as a fuzzer's enable/disable makes them, never start a process each)."""
+        self._to_pack += paths
+
+    def _start_packer(self) -> None:
+        paths, self._to_pack = self._to_pack, []
+        nice = shutil.which("nice")  # from its first instruction, not after its imports
+        argv = [sys.executable, "-m", "kneectl.trials", "pack", *map(str, paths)]
         with contextlib.suppress(OSError):
-            self._packers.append(
-                subprocess.Popen(
-                    [sys.executable, "-m", "kneectl.trials", "pack", *map(str, paths)],
-                    stdin=subprocess.DEVNULL,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
+            self._packer = subprocess.Popen(
+                [nice, "-n", str(PACKER_NICE), *argv] if nice else argv,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
             )
 
     def _pack_leftovers(self) -> None:
@@ -403,6 +415,7 @@ class TelemetryWriter:
                 trials.write_json(side, info)
         if left:
             self._pack(left)
+            self._start_packer()
 
     def close(self) -> None:
         """Write what is left, end the open trial, flush; wait for the packers (bounded)."""
@@ -417,9 +430,16 @@ class TelemetryWriter:
         os.fsync(self._idle.fileno())
         self._idle.close()
         deadline = time.monotonic() + PACK_WAIT_S
-        for p in self._packers:
+        while self._packer is not None or self._to_pack:
+            if self._packer is None:
+                self._start_packer()
+                if self._packer is None:  # could not start one: the .npy stay, readable
+                    break
             with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(max(0.0, deadline - time.monotonic()))
+                self._packer.wait(max(0.0, deadline - time.monotonic()))
+            if self._packer.poll() is None:  # past the wait: the next start packs the rest
+                break
+            self._packer = None
 
 
 def _motions(events: list[dict[str, Any]], requests: list[dict[str, Any]]) -> list[dict[str, Any]]:

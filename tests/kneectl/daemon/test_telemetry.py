@@ -205,3 +205,34 @@ def test_tiny_budget_deletes_the_oldest_never_the_current_never_passes(tmp_path:
     (t,) = trials.list_trials(tmp_path)
     assert t.info["budget_dropped_rows"] > 0
     assert trials.directory_bytes(tmp_path) <= 1_000_000
+
+
+def test_trials_that_end_every_second_share_one_packer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A socket fuzzer's enable/disable makes a trial a second: never a process each."""
+    import subprocess
+
+    from kneectl.daemon import telemetry
+
+    started: list[list[str]] = []
+    real = subprocess.Popen
+
+    def popen(argv: list[str], **kwargs: Any) -> Any:
+        started.append(argv)
+        return real(argv, **kwargs)
+
+    monkeypatch.setattr(telemetry.subprocess, "Popen", popen)
+    w, loop = writer(tmp_path)
+    parts = []
+    for _ in range(12):
+        parts += [(0.05, State.READY), (0.2, State.ENABLED)]
+    for i, rows in enumerate(script(*parts, (0.05, State.READY))):
+        loop.pending.append(rows)
+        w._take(loop.drain_telemetry())
+        w._finish_due(1e12 if i % 2 else 0.0)  # every trial's grace over at once
+    w.close()
+    found = trials.list_trials(tmp_path)
+    assert len(found) == 12 and all(t.info["format"] == "parquet" for t in found)
+    assert 1 <= len(started) <= 3, [len(a) for a in started]
+    assert all(a[1:3] == ["-n", "19"] for a in started)  # nice from the first instruction
