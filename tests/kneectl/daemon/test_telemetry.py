@@ -213,8 +213,6 @@ def test_trials_that_end_every_second_share_one_packer(
     """A socket fuzzer's enable/disable makes a trial a second: never a process each."""
     import subprocess
 
-    from kneectl.daemon import telemetry
-
     started: list[list[str]] = []
     real = subprocess.Popen
 
@@ -222,7 +220,7 @@ def test_trials_that_end_every_second_share_one_packer(
         started.append(argv)
         return real(argv, **kwargs)
 
-    monkeypatch.setattr(telemetry.subprocess, "Popen", popen)
+    monkeypatch.setattr("kneectl.daemon.telemetry.subprocess.Popen", popen)
     w, loop = writer(tmp_path)
     parts = []
     for _ in range(12):
