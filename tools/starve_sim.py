@@ -35,6 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from kneectl.trials import read_run_of  # noqa: E402
 from tests.busutil import running_firmware_sim, unique_bus_spec  # noqa: E402
 from tests.integration.daemon_util import loosest_lost_detections, running_daemon  # noqa: E402
 
@@ -110,7 +111,7 @@ def one_run(busy: float, seconds: float) -> dict[str, Any]:
             end_s = daemon.status()["loop_time_s"]
             time.sleep(0.5)
             after = daemon.status()
-            data = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
+            data = read_run_of(daemon.telemetry_file())
     starved = data[(data["t_s"] >= start_s + 0.1) & (data["t_s"] < end_s)]
     return {
         "missing": float(np.mean(starved["missing"] > 0)),

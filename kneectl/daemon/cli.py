@@ -112,7 +112,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print(f"kneectl run: {exc}", file=sys.stderr)
         return 2
     configure_logging(None if args.log_format == "auto" else args.log_format == "json")
-    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir)
+    if args.bus_log is not None:
+        from kneectl.daemon.buslog import BusLogError, check_path
+
+        try:
+            check_path(args.bus_log)
+        except BusLogError as exc:
+            print(f"kneectl run: {exc}", file=sys.stderr)
+            return 2
+    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir, args.bus_log)
     try:
         daemon.start()
     except StartupError as exc:
@@ -316,33 +324,6 @@ def _cmd_jog(args: argparse.Namespace) -> int:
     return _ended(s, "jog") or (0 if s["state"] == "ENABLED" else EXIT_REFUSED)
 
 
-# --- plot ---------------------------------------------------------------------------------------
-
-
-def _cmd_plot(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from kneectl.plotting import plot_tracking
-
-    path: Path = args.file
-    try:
-        data = np.genfromtxt(path, delimiter=",", names=True)
-    except (OSError, ValueError) as exc:
-        print(f"kneectl plot: cannot read {path}: {exc}", file=sys.stderr)
-        return 2
-    if data.size == 0 or "desired_deg" not in (data.dtype.names or ()):
-        print(f"kneectl plot: {path} is not a kneectl telemetry file", file=sys.stderr)
-        return 2
-    data = np.atleast_1d(data)
-    out = args.out or path.with_suffix("")
-    paths = plot_tracking(
-        out, data["t_s"], data["desired_deg"], data["actual_deg"], data["u_nm"], path.name
-    )
-    for p in paths:
-        print(p)
-    return 0
-
-
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "run",
@@ -360,7 +341,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--socket", help="control socket path (default: config daemon.socket_path)")
     p.add_argument(
         "--telemetry-dir",
-        help="where the run's telemetry CSV goes (default: config daemon.telemetry_dir)",
+        help="where the run's trials go (default: config daemon.telemetry_dir)",
+    )
+    p.add_argument(
+        "--bus-log",
+        type=Path,
+        metavar="FILE",
+        help="every frame on the bus into FILE: .log (candump) or .asc (Vector)",
     )
     p.add_argument(
         "--state-dir",
@@ -407,10 +394,3 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--speed", type=float, metavar="DPS", help="peak speed, °/s")
     p.add_argument("--detach", action="store_true", help=detach_help)
     p.set_defaults(func=_cmd_jog)
-
-    p = sub.add_parser(
-        "plot", help="figures in the style of the paper's Figs. 8-10 from a telemetry file"
-    )
-    p.add_argument("file", type=Path)
-    p.add_argument("--out", type=Path, help="directory for the PNGs (default: next to FILE)")
-    p.set_defaults(func=_cmd_plot)

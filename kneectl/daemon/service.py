@@ -33,6 +33,7 @@ from kneectl.bus.spec import BusSpec, open_bus
 from kneectl.config import Config, DaemonConfig
 from kneectl.control.feasibility import admit_gait
 from kneectl.control.trajectory import gait_cycle_s
+from kneectl.daemon.buslog import BusLog
 from kneectl.daemon.engine import ControlLoop
 from kneectl.daemon.layout import (
     ALLOWED_IN,
@@ -61,7 +62,7 @@ from kneectl.daemon.protocol import (
 )
 from kneectl.daemon.safety import Fault, describe_fault
 from kneectl.daemon.server import ControlServer, Peer, SocketInUseError
-from kneectl.daemon.telemetry import TelemetryWriter, telemetry_path
+from kneectl.daemon.telemetry import TelemetryWriter
 from kneectl.logs import get_logger
 
 __all__ = ["Daemon", "StartupError"]
@@ -109,6 +110,7 @@ class Daemon:
         socket_path: str,
         telemetry_dir: Path,
         state_dir: Path | None = None,
+        bus_log: Path | None = None,
     ) -> None:
         self.cfg = cfg
         self.bus_spec = bus
@@ -125,6 +127,8 @@ class Daemon:
         self.loop: ControlLoop | None = None
         self.server: ControlServer | None = None
         self.telemetry: TelemetryWriter | None = None
+        self.bus_log_path = bus_log
+        self.bus_log: BusLog | None = None
         self.started_monotonic = time.monotonic()
         self._stop_requested = threading.Event()
         self._last_state = -1
@@ -146,6 +150,12 @@ class Daemon:
             "control socket listening", path=self.socket_path, mode=cfg.daemon.socket_mode
         )
         pending = self._open_state_dir()
+        if self.bus_log_path is not None:  # from the start: bring-up's SDO traffic too
+            try:
+                self.bus_log = BusLog(self.bus_spec, self.bus_log_path)
+            except Exception as exc:  # python-can raises many kinds
+                raise StartupError(f"bus log {self.bus_log_path}: {exc}") from None
+            self.log.info("bus log", path=str(self.bus_log_path))
         errno_ = native.lock_memory()
         refusal = realtime_refusal(cfg.daemon, "mlockall", f"errno {errno_}") if errno_ else None
         if refusal:
@@ -184,7 +194,7 @@ class Daemon:
             # cycles but the cycle
             gc.freeze()
             gc.enable()
-            self.telemetry = TelemetryWriter(self.loop, telemetry_path(self.telemetry_dir))
+            self.telemetry = TelemetryWriter(self.loop, self.telemetry_dir, cfg)
             self.telemetry.start()
             self.loop.start()
             rt = self.loop.realtime
@@ -333,7 +343,10 @@ class Daemon:
 
     def _pump_events(self) -> None:
         assert self.loop is not None
-        for row in self.loop.drain_events():
+        rows = self.loop.drain_events()
+        if self.telemetry is not None:
+            self.telemetry.note_events(rows)  # faults, gait cycles: the trials' sidecars
+        for row in rows:
             kind = int(row["kind"])
             t_s = round(float(row["t_s"]), 6)
             a, b, c, d = int(row["a"]), float(row["b"]), int(row["c"]), float(row["d"])
@@ -478,6 +491,7 @@ class Daemon:
                 request.id,
             )
         a0 = a1 = 0.0
+        cycle_s = None
         if request.cmd == "gait":
             # nothing moves for a gait the axis cannot follow (BRIEF §2): its predicted peak
             # torque and knee speed within limit_fraction of the limits
@@ -495,7 +509,7 @@ class Daemon:
                         ),
                     },
                 )
-            a0 = gait_cycle_s(self.cfg.trajectory.gait, float(args["speed_kph"]))
+            a0 = cycle_s = gait_cycle_s(self.cfg.trajectory.gait, float(args["speed_kph"]))
             a1 = float(args["cycles"])
         elif request.cmd == "jog":
             a0 = math.radians(float(args["target_deg"]))
@@ -519,6 +533,8 @@ class Daemon:
         who = {"pid": peer.pid, "uid": peer.uid} if peer is not None else {"pid": None}
         self.log.info("request", cmd=request.cmd, **args, **who)
         if request.cmd in ("gait", "jog"):
+            if self.telemetry is not None:
+                self.telemetry.note_request(request.cmd, dict(args), cycle_s)
             if detach:
                 self.log.warning("motion detached: no lease, it runs to its end", **who)
             else:
@@ -615,6 +631,8 @@ class Daemon:
             self.log.info(
                 "telemetry written", path=str(self.telemetry.path), rows=self.telemetry.rows_written
             )
+        if self.bus_log is not None:
+            self.bus_log.close()
         if self.server is not None:
             self.server.close()
         if self.state is not None:
