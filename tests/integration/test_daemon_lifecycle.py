@@ -197,6 +197,7 @@ def test_sigterm_mid_gait_stops_the_leg_before_the_torque_goes_off(
 
     from kneectl.config import load_config
     from kneectl.daemon.layout import State
+    from kneectl.trials import read_run_of
 
     cfg = load_config()
     with running_daemon(firmware_sim.spec, tmp_path) as daemon:
@@ -206,7 +207,7 @@ def test_sigterm_mid_gait_stops_the_leg_before_the_torque_goes_off(
         daemon.wait_for(lambda s: s["motion"] == "gait", 10.0, "the gait to start")
         daemon.wait_for(lambda s: abs(s["velocity_dps"]) > 60.0, 5.0, "the swing")
         assert daemon.stop(signal.SIGTERM) == 0
-        rows = np.genfromtxt(daemon.telemetry_file(), delimiter=",", names=True)
+        rows = read_run_of(daemon.telemetry_file())  # the idle CSV and the trial
     state = rows["state"].astype(int)
     torque_states = (State.ENABLED, State.RUNNING, State.STOPPING, State.SHUTTING_DOWN)
     term = int(np.argmax(state == State.STOPPING))  # SIGTERM: the run-out begins
