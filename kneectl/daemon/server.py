@@ -196,7 +196,9 @@ class ControlServer:
                 self.selector.register(self.listener, selectors.EVENT_READ, None)
             else:
                 timeout_s = min(timeout_s, paused_until - now)
-        backlog = [c for c in self.clients.values() if b"\n" in c.inbuf]
+        # lines left over from the last poll whose replies may go out now; a client whose
+        # replies are backed up waits for its socket to drain (a write event), not in a spin
+        backlog = [c for c in self.clients.values() if self._may_serve(c)]
         for waiting in backlog:  # lines left over from the last poll
             if waiting.sock.fileno() in self.clients:
                 self._serve_lines(waiting)
@@ -217,6 +219,10 @@ class ControlServer:
     def _reap(self, now: float) -> None:
         """Cut off the clients that left half a line too long, or have gone idle."""
         for client in list(self.clients.values()):
+            if client.outbuf:  # what the client took since the last poll counts as read
+                self._flush(client)
+                if client.sock.fileno() not in self.clients:
+                    continue
             begun = client.partial_since_s
             stalled = client.output_stalled_since_s
             if stalled is not None and now - stalled > OUTPUT_STALL_S:

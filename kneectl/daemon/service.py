@@ -626,13 +626,13 @@ class Daemon:
             except Exception as exc:
                 self.log.warning("could not put the nodes in pre-operational", error=str(exc))
             self.loop.sock.close()
+        if self.bus_log is not None:  # before the telemetry's packer wait: its tail is kept
+            self.bus_log.close()
         if self.telemetry is not None:
             self.telemetry.close()
             self.log.info(
                 "telemetry written", path=str(self.telemetry.path), rows=self.telemetry.rows_written
             )
-        if self.bus_log is not None:
-            self.bus_log.close()
         if self.server is not None:
             self.server.close()
         if self.state is not None:

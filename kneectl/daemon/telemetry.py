@@ -61,7 +61,10 @@ PACKER_NICE = 19
 IDLE_PERIOD_S = 0.1  # the idle heartbeat: 10 Hz
 FAULT_TAIL_S = 1.0  # a trial keeps the first second of FAULT: the quick stop and the run-out
 EVENT_GRACE_S = 0.5  # a trial's sidecar waits this long for the events of its last rows
-PACK_WAIT_S = 60.0  # at shutdown, for the packers still running
+# at shutdown, for the packer still running: within the unit's TimeoutStopSec (10 s) after
+# the run-out and the quick stop; what is not packed by then stays as .npy (readable), and the
+# next start packs it
+PACK_WAIT_S = 4.0
 MIN_FREE_BYTES = 64 << 20  # leave the file system this much, whatever the budget says
 
 TORQUE_STATES = frozenset(

@@ -304,3 +304,38 @@ def test_out_of_file_descriptors_backs_off_logs_once_and_recovers(public_dir: Pa
         for sock in waiting:
             sock.close()
         s.close()
+
+
+def test_a_client_whose_replies_are_backed_up_is_waited_for_not_spun_on(
+    public_dir: Path,
+) -> None:
+    """Lines wait while a slow reader's replies are backed up: the server's poll then sleeps
+    until the socket drains (a write event) instead of returning at once to serve lines it
+    may not serve (a spin that took a core until the client was cut off)."""
+    import time
+
+    from kneectl.daemon.server import OUTPUT_HIGH_WATER, ControlServer
+
+    server = ControlServer(
+        str(public_dir / "c.sock"), 0o660, "", lambda line, peer: b"r" * 1000 + b"\n"
+    )
+    sock = connect(server.path)
+    try:
+        sock.setblocking(False)
+        with contextlib.suppress(BlockingIOError):
+            for _ in range(400):
+                sock.send(b"x\n" * 100)  # never read: the replies back up
+        for _ in range(200):  # until the server holds its high water of replies
+            server.poll(0.001)
+            (client,) = server.clients.values()
+            if len(client.outbuf) >= OUTPUT_HIGH_WATER and b"\n" in client.inbuf:
+                break
+        assert len(client.outbuf) >= OUTPUT_HIGH_WATER and b"\n" in client.inbuf
+        polls, start = 0, time.monotonic()
+        while time.monotonic() - start < 0.3:
+            server.poll(0.05)
+            polls += 1
+        assert polls <= 8, polls  # 0.05 s each: slept, not spun (a spin does thousands)
+    finally:
+        sock.close()
+        server.close()
