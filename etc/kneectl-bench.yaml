@@ -20,8 +20,10 @@ limits:
   heartbeat_lost_periods: 10    # 100 ms without a heartbeat instead of 30 ms
   held_cycles_max: 25           # the torque held through the same 25 ms stall
   window_cycles: 62             # the longest window (62 ms); in it, one such stall and
-  pdo_missing_in_window_max: 30 # a little more rides through, two do not
-  held_in_window_max: 30        # (the held torque: the same)
+  pdo_missing_in_window_max: 45 # more ride through: udp_multicast's ~100-150 µs a frame
+  held_in_window_max: 45        # comes on top of firmware_sim's wire time, and answers
+                                # came past the 0.8 ms window in 31 of 62 cycles at load 1
+                                # (CI, 2026-12-15: soak and READY), not on a real bus
   encoder_disagreement_in_window_max: 10  # an old TPDO after a stall disagrees for a cycle
 
 daemon:
