@@ -32,6 +32,7 @@ from kneectl.config import (
     BENCH_PROFILE,
     LOST_DETECTION_MAX_S,
     edited_yaml,
+    load_config,
     most_lost_cycles,
     profile_changes,
 )
@@ -126,6 +127,16 @@ def within_envelope(edits: dict[str, Any], period_s: float) -> dict[str, Any]:
         out["daemon.drive_heartbeat_consumer_ms"], round(LOST_DETECTION_MAX_S * 1000)
     )
     return out
+
+
+def exoskeleton_consumer_ms(period_s: float) -> int:
+    """The drive's heartbeat consumer of etc/kneectl.yaml (50 ms) as a test at ``period_s``
+    may run it: at the vcan stages' slow periods the master's heartbeat is up to
+    SLOW_HEARTBEAT_MS (50 ms) and the consumer must be longer than that (kneectl/config.py),
+    so there it is two of those periods (100 ms at 5 ms), within the envelope's 200 ms."""
+    shipped = load_config().daemon.drive_heartbeat_consumer_ms
+    heartbeat_ms = min(max(10, round(10 * period_s / 0.001)), max(10, SLOW_HEARTBEAT_MS))
+    return min(max(shipped, 2 * heartbeat_ms), round(LOST_DETECTION_MAX_S * 1000))
 
 
 def loosest_lost_detections(period_s: float, heartbeat_ms: int = 10) -> dict[str, Any]:

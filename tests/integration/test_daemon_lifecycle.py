@@ -27,6 +27,7 @@ from tests.integration.daemon_util import (
     MASTER_HEARTBEAT,
     SYNC,
     daemon_config,
+    exoskeleton_consumer_ms,
     needs_fast_loop,
     running_daemon,
     watching,
@@ -229,7 +230,7 @@ def test_kill_9_makes_the_drive_fault_within_its_heartbeat_consumer_time(
     firmware_sim: SimProcess, tmp_path: Path
 ) -> None:
     # the exoskeleton's consumer time (at the test period), not the tolerant test config's
-    consumer_ms = max(50, round(50 * sync_period_s() / 0.001))
+    consumer_ms = exoskeleton_consumer_ms(sync_period_s())
     edits = {"daemon.drive_heartbeat_consumer_ms": consumer_ms}
     with (
         watching(firmware_sim.spec) as watch,

@@ -39,6 +39,7 @@ from tests.integration.daemon_util import (
     controlword,
     drive_statusword,
     drive_torque_permille,
+    exoskeleton_consumer_ms,
     needs_fast_loop,
     rpdo_torque_permille,
     running_daemon,
@@ -449,17 +450,18 @@ def test_a_drive_whose_torque_does_not_follow_faults(rig: Rig, sub: int, value: 
 
 
 @pytest.mark.daemon_edits(
-    {"daemon.drive_heartbeat_consumer_ms": SHIPPED.daemon.drive_heartbeat_consumer_ms}
+    {"daemon.drive_heartbeat_consumer_ms": exoskeleton_consumer_ms(sync_period_s())}
 )
 def test_a_drive_that_ignores_the_controlword_is_cut_off_for_its_heartbeat_consumer(
     rig: Rig,
 ) -> None:
     """In FAULT the drive stays in OPERATION ENABLED whatever it is sent: the daemon stops
     the master heartbeat and sends it NMT stop. Its consumer (the exoskeleton's 50 ms, not
-    the bench's 200) then stops it within 200 ms of the FAULT: the last heartbeat + 50 ms.
+    the bench's 200; 100 ms at the vcan stage's 5 ms, whose master heartbeat is 50 ms) then
+    stops it within 200 ms of the FAULT: the last heartbeat + the consumer time.
     (firmware_sim's drive also quick-stops on leaving NMT OPERATIONAL; in STOPPED it sends
     no PDO and no EMCY, so its state is read after the reset's NMT start.)"""
-    consumer_s = SHIPPED.daemon.drive_heartbeat_consumer_ms * 1e-3
+    consumer_s = exoskeleton_consumer_ms(sync_period_s()) * 1e-3
     rig.enable(hold_deg=30.0)
     rig.watch.inject(DRIVE, CONTROLWORD_IGNORED, 1)
     rig.trip(SENSOR, SENSOR_JUMP_DEG, 40.0, "angle_limit")
