@@ -75,6 +75,10 @@ class Master:
         self.slowness = max(1.0, period_s / 0.001)
         for node in (self.drive, self.sensor):
             node.sdo.RESPONSE_TIMEOUT = 1.0 * self.slowness
+            # ask again, up to 3 times, as the daemon's tests do (daemon_util): in CI's UML
+            # stage at 1 ms two SDO transfers in a row went unanswered for 1 s + 1 retry each
+            # while this process took 1 kHz SYNC, RPDO and four TPDOs on one guest CPU
+            node.sdo.MAX_RETRIES = 3
         for name in ("TIMEOUT_RESET_FAULT", "TIMEOUT_SWITCH_OP_MODE", "TIMEOUT_SWITCH_STATE_FINAL",
                      "TIMEOUT_SWITCH_STATE_SINGLE", "TIMEOUT_CHECK_TPDO"):
             setattr(self.drive, name, getattr(co.BaseNode402, name) * self.slowness)
@@ -146,6 +150,18 @@ class Master:
         if rpdo is not None:
             self.send(DRIVE_RPDO1, rpdo)
         return Cycle(t_sync, frames)
+
+    def settle(self, quiet_s: float = 0.05, timeout_s: float = 2.0) -> None:
+        """Until no TPDO came for ``quiet_s``: after SYNCs this master did not wait on (a
+        kernel-timed ``network.sync``), so that answers still on their way are not taken for
+        the next ``cycle``'s (one late TPDO2 shifts every later cycle's by one SYNC)."""
+        tpdos = {0x180 + 0x100 * k + node for k in range(4) for node in (1, 2)}
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            mark = self.recorder.mark()
+            if self.recorder.wait_for(lambda f: f.cob_id in tpdos, quiet_s, mark) is None:
+                return
+        raise AssertionError(f"TPDOs still coming {timeout_s} s after the SYNCs stopped")
 
     def cycles_for(self, seconds: float) -> int:
         """SYNC cycles that take ``seconds`` of the leg's time at this period (at least 3)."""
