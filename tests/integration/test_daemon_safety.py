@@ -476,7 +476,9 @@ def test_a_drive_that_ignores_the_controlword_is_cut_off_for_its_heartbeat_consu
     after = [f for f in frames[stop_at:] if f.cob_id == DRIVE_TPDO1]
     assert after and all(_state(drive_statusword(f)) == C.OPERATION_ENABLED for f in after[:5])
     nmt_stop = next(f for f in frames if f.cob_id == 0x000 and f.data[:2] == bytes([0x02, 1]))
-    beats = [f.time_s for f in frames if f.cob_id == MASTER_HEARTBEAT]
+    # every heartbeat seen, not only since the mark: at the vcan stage's 5 ms the master's
+    # heartbeat is 50 ms, and the FAULT can come before the first one after the mark
+    beats = [f.time_s for f in rig.watch.frames() if f.cob_id == MASTER_HEARTBEAT]
     assert not [t for t in beats if t > nmt_stop.time_s], "the master heartbeat went on"
     last_beat = max(t for t in beats if t <= nmt_stop.time_s)
     cut_ms = (nmt_stop.time_s - fault_s) * 1000.0
@@ -495,8 +497,17 @@ def test_a_drive_that_ignores_the_controlword_is_cut_off_for_its_heartbeat_consu
         status = rig.daemon.wait_for(lambda s: s["state"] in ("READY", "FAULT"), 10.0, "reset")
         if status["state"] == "READY":
             break
-        rig.daemon.command("reset")
-    assert rig.daemon.status()["state"] == "READY"
+        # the leg swings down from 30° torque-free meanwhile: a reset while it is past the
+        # hard limit (-9.7° seen at 5 ms) faults angle_limit again
+        rig.daemon.wait_for(
+            lambda s: abs(s["velocity_dps"]) < 2.0 and abs(s["angle_deg"]) < 5.0, 10.0,
+            "the leg at rest",
+        )
+        assert rig.daemon.command("reset")["ok"]
+        # the cycle takes the request up (RESETTING) at its next period: until then the
+        # status still says FAULT (at 5 ms the three resets went by before one was walked)
+        time.sleep(50 * sync_period_s())
+    rig.daemon.wait_state("READY")
 
 
 # the limit cycle of a controller with too much gain and no slew limit (in simulation it
