@@ -6,6 +6,8 @@ everything on the bus. Nothing here shares code with firmware_sim except opening
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -150,6 +152,25 @@ class Master:
         if rpdo is not None:
             self.send(DRIVE_RPDO1, rpdo)
         return Cycle(t_sync, frames)
+
+    @contextmanager
+    def hearing_only_answers(self) -> Iterator[None]:
+        """Within: this master's socket takes only the nodes' frames (EMCY, TPDOs, SDO
+        answers, heartbeats), not the SYNC and RPDOs it sends with a kernel timer (canopen's
+        ``network.sync``, ``rpdo.start``): in UML at 1 ms those came back to its socket at
+        2 kHz on top of 3 kHz of TPDOs, and while canopen's notifier lagged the socket
+        dropped SDO answers (a second socket with a filter saw all 80 of 80 answers, canopen
+        missed 1-3 of them, in 3 of 6 probe runs). On SocketCAN the kernel filters; elsewhere
+        python-can does, after the datagram was read."""
+        self.bus.set_filters([
+            {"can_id": cob, "can_mask": mask, "extended": False}
+            for cob, mask in ((0x081, 0x7FF), (0x082, 0x7FF), (0x180, 0x780), (0x280, 0x780),
+                              (0x380, 0x780), (0x480, 0x780), (0x580, 0x780), (0x700, 0x780))
+        ])
+        try:
+            yield
+        finally:
+            self.bus.set_filters(None)
 
     def settle(self, quiet_s: float = 0.05, timeout_s: float = 2.0) -> None:
         """Until no TPDO came for ``quiet_s``: after SYNCs this master did not wait on (a

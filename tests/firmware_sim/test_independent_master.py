@@ -112,28 +112,29 @@ def test_remap_walk_402_and_cst_motion_matches_model(
         m.network.add_node(drive)
 
         # 402 walk with canopen's own SYNC and periodic RPDO
-        drive.setup_402_state_machine(read_pdos=False)
-        drive.sdo[0x605A].raw = 6  # quick stop, then stay in QUICK STOP ACTIVE
-        m.network.nmt.state = "OPERATIONAL"  # both nodes
-        m.network.sync.start(sync_period)
-        drive.rpdo[1]["Target torque"].raw = 0
-        drive.rpdo[1].start(sync_period)
-        try:
-            drive.check_statusword(timeout=2.0)  # the first TPDO1
-            assert drive.state == "SWITCH ON DISABLED"
-            drive.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
-            assert drive.op_mode == "CYCLIC SYNCHRONOUS TORQUE"
-            with pytest.raises(canopen.SdoAbortedError) as refused:
-                drive.sdo[0x6060].raw = 1  # profile position: not on this drive
-            assert refused.value.code == 0x06090030
-            for target in ("READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED",
-                           "QUICK STOP ACTIVE", "OPERATION ENABLED", "SWITCHED ON",
-                           "READY TO SWITCH ON", "SWITCH ON DISABLED", "OPERATION ENABLED"):
-                drive.state = target
-                assert drive.state == target
-        finally:
-            drive.rpdo[1].stop()
-            m.network.sync.stop()
+        with m.hearing_only_answers():
+            drive.setup_402_state_machine(read_pdos=False)
+            drive.sdo[0x605A].raw = 6  # quick stop, then stay in QUICK STOP ACTIVE
+            m.network.nmt.state = "OPERATIONAL"  # both nodes
+            m.network.sync.start(sync_period)
+            drive.rpdo[1]["Target torque"].raw = 0
+            drive.rpdo[1].start(sync_period)
+            try:
+                drive.check_statusword(timeout=2.0)  # the first TPDO1
+                assert drive.state == "SWITCH ON DISABLED"
+                drive.op_mode = "CYCLIC SYNCHRONOUS TORQUE"
+                assert drive.op_mode == "CYCLIC SYNCHRONOUS TORQUE"
+                with pytest.raises(canopen.SdoAbortedError) as refused:
+                    drive.sdo[0x6060].raw = 1  # profile position: not on this drive
+                assert refused.value.code == 0x06090030
+                for target in ("READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED",
+                               "QUICK STOP ACTIVE", "OPERATION ENABLED", "SWITCHED ON",
+                               "READY TO SWITCH ON", "SWITCH ON DISABLED", "OPERATION ENABLED"):
+                    drive.state = target
+                    assert drive.state == target
+            finally:
+                drive.rpdo[1].stop()
+                m.network.sync.stop()
         m.settle()  # the last of those SYNCs' answers (in UML they came after the next SYNC)
 
         # 1000 SYNC cycles in lockstep, constant torque
