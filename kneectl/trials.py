@@ -9,11 +9,12 @@ pyarrow never enters the daemon) writes ``<trial>.parquet`` and removes the ``.n
 
 The Parquet file holds each column as an integer in a unit named in the column
 (``actual_mdeg``: millidegrees, ``wake_latency_us``: whole microseconds; :data:`FILE_COLUMNS`),
-delta-encoded and zstd-compressed: pandas (``pd.read_parquet``) and pyarrow read it
-directly, and :func:`read_trial` gives back the ring's columns in their float units. Why
-integers: the noise of a measured float does not compress (float32 with byte-stream split:
-136 MB per hour of gait; these integers: ~54 MB, docs/trials.md). A millidegree is finer
-than the sensor's count (360°/65536 = 5.5 mdeg).
+zstd-compressed: pandas (``pd.read_parquet``) and pyarrow read it directly, and
+:func:`read_trial` gives back the ring's columns in their float units. Why integers: the noise
+of a measured float does not compress (float32 with byte-stream split: 136 MB per hour of
+gait; these integers: 55 MB, docs/trials.md). A millidegree is finer than the sensor's count
+(360°/65536 = 5.5 mdeg). Format 2 (:data:`LAYOUTS`) stores a few columns less a column they
+follow (``work_us-rx_us``), named so, with the recipe in the file's metadata: 39 MB.
 
 Idle time (READY, STARTING, FAULT after the first second) is not a trial: a 10 Hz heartbeat of
 it goes into the run's CSV (``kneectl-<stamp>-<pid>.csv``), every row of the ring's layout.
@@ -38,6 +39,7 @@ from kneectl.daemon.layout import TELEMETRY, TELEMETRY_COLUMNS
 
 __all__ = [
     "FILE_COLUMNS",
+    "FORMAT_VERSION",
     "TrialInfo",
     "list_trials",
     "pack_trial",
@@ -104,8 +106,67 @@ def read_npy(path: Path) -> np.ndarray:
 
 # --- the packed Parquet file ---------------------------------------------------------------
 
+# The file's layout, by version; the version and the recipe of every column are written into
+# the file's metadata (``kneectl``: ``format_version``, ``columns``), so that a reader needs
+# no table of its own to decode a file. Format 1 (no ``format_version``): every
+# FILE_COLUMNS column as it is, int64, delta-encoded. Format 2: a column that follows
+# another of the same row is stored less it (``sync_late_us-wake_latency_us``: the SYNC's
+# lateness is the wake latency plus a few µs), as int32 where the values fit, each with the
+# encoding that measured smallest on a recorded 10-minute run (docs/trials.md: 55.3 → 39 MB
+# per hour of gait; tools/trials_size.py).
+FORMAT_VERSION = 2
+DELTA = "DELTA_BINARY_PACKED"  # slow signals: the differences of neighbouring rows are small
+SPLIT = "BYTE_STREAM_SPLIT"  # noise around a level (timings): zstd finds the bytes' patterns
+PLAIN = "PLAIN"
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How a file stores the FILE_COLUMNS quanta: each file column is one quanta column less
+    the sum of ``coefficient × other quanta column`` of the same row, in int64 arithmetic
+    (which wraps, so that the reader's sum gives back every value exactly)."""
+
+    version: int
+    minus: dict[str, dict[str, int]]  # quanta column -> {quanta column: coefficient}
+    encoding: dict[str, str]  # quanta column -> Parquet encoding (default DELTA)
+    narrow: bool  # int32 where a column's stored values fit
+
+    def file_name(self, column: str) -> str:
+        terms = self.minus.get(column, {})
+        return column + "".join(("-" if k > 0 else "+") + ref for ref, k in terms.items())
+
+
+LAYOUTS: dict[int, Layout] = {
+    1: Layout(1, {}, {}, narrow=False),
+    2: Layout(
+        2,
+        minus={
+            "sync_late_us": {"wake_latency_us": 1},
+            "work_us": {"rx_us": 1},
+            # eq. 21, z1 = x1 − x1d (x1: the angle the controller was given, near actual_deg)
+            "z1_mdeg": {"actual_mdeg": 1, "desired_mdeg": -1},
+            "encoder_angle_mdeg": {"actual_mdeg": 1},
+        },
+        encoding={
+            "state": PLAIN,
+            "statusword": PLAIN,
+            "desired_mdeg": SPLIT,  # the same gait cycle over again: zstd's matches
+            "z1_mdeg": PLAIN,
+            "encoder_angle_mdeg": SPLIT,
+            "wake_latency_us": SPLIT,
+            "sync_late_us": SPLIT,
+            "rx_us": SPLIT,
+            "work_us": SPLIT,
+            "missing": SPLIT,
+        },
+        narrow=True,
+    ),
+}
+INT32 = np.iinfo(np.int32)
+
 
 def to_file_columns(rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The ring's rows as the integer quanta of FILE_COLUMNS (format 1's columns)."""
     out: dict[str, np.ndarray] = {}
     for name, (file_name, unit) in FILE_COLUMNS.items():
         v = rows[name]
@@ -125,12 +186,61 @@ def from_file_columns(columns: dict[str, np.ndarray]) -> np.ndarray:
     return rows
 
 
-def write_parquet(path: Path, rows: np.ndarray, metadata: dict[str, Any]) -> None:
+def encode(quanta: dict[str, np.ndarray], layout: Layout) -> dict[str, np.ndarray]:
+    """The file's columns of ``quanta`` in ``layout``, in FILE_COLUMNS order."""
+    out: dict[str, np.ndarray] = {}
+    with np.errstate(over="ignore"):
+        for column, v in quanta.items():
+            for ref, k in layout.minus.get(column, {}).items():
+                v = v - np.int64(k) * quanta[ref]
+            fits = not len(v) or (INT32.min <= v.min() and v.max() <= INT32.max)
+            if layout.narrow and fits:
+                v = v.astype(np.int32)
+            out[layout.file_name(column)] = v
+    return out
+
+
+def decode(
+    stored: dict[str, np.ndarray], recipe: dict[str, Any], where: Path
+) -> dict[str, np.ndarray]:
+    """The FILE_COLUMNS quanta from a file's columns, by the file's own recipe (``columns``:
+    file column -> {"of": quanta column, "minus": {quanta column: coefficient}})."""
+    quanta: dict[str, np.ndarray] = {}
+    todo = dict(recipe)
+    with np.errstate(over="ignore"):
+        while todo:
+            ready = [n for n, r in todo.items() if all(ref in quanta for ref in r.get("minus", {}))]
+            if not ready:
+                raise ValueError(f"{where}: columns {sorted(todo)} refer to no column of it")
+            for n in ready:
+                r = todo.pop(n)
+                if n not in stored:
+                    raise ValueError(f"{where}: column {n!r} of its recipe is missing")
+                v: np.ndarray = stored[n].astype(np.int64)
+                for ref, k in r.get("minus", {}).items():
+                    v = v + np.int64(k) * quanta[ref]
+                quanta[str(r["of"])] = v
+    missing = [f for f, _ in FILE_COLUMNS.values() if f not in quanta]
+    if missing:
+        raise ValueError(f"{where}: no column for {missing}")
+    return quanta
+
+
+def write_parquet(
+    path: Path, rows: np.ndarray, metadata: dict[str, Any], version: int = FORMAT_VERSION
+) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.table(to_file_columns(rows))
-    table = table.replace_schema_metadata({"kneectl": json.dumps(metadata)})
+    layout = LAYOUTS[version]
+    quanta = to_file_columns(rows)
+    columns = encode(quanta, layout)
+    recipe = {
+        layout.file_name(c): {"of": c, "minus": layout.minus[c]} if c in layout.minus else {"of": c}
+        for c in quanta
+    }
+    meta = {**metadata, "format_version": version, "columns": recipe}
+    table = pa.table(columns).replace_schema_metadata({"kneectl": json.dumps(meta)})
     tmp = path.with_name(path.name + ".tmp")
     pq.write_table(
         table,
@@ -138,16 +248,27 @@ def write_parquet(path: Path, rows: np.ndarray, metadata: dict[str, Any]) -> Non
         compression="zstd",
         compression_level=ZSTD_LEVEL,
         use_dictionary=False,
-        column_encoding=dict.fromkeys(table.column_names, "DELTA_BINARY_PACKED"),
+        column_encoding={layout.file_name(c): layout.encoding.get(c, DELTA) for c in quanta},
     )
     os.replace(tmp, path)
 
 
 def read_parquet(path: Path) -> np.ndarray:
+    """A packed trial's rows, of any format this version knows (a newer one is refused)."""
     import pyarrow.parquet as pq
 
     table = pq.read_table(path)
-    return from_file_columns({n: table.column(n).to_numpy() for n in table.column_names})
+    raw = (table.schema.metadata or {}).get(b"kneectl")
+    meta: dict[str, Any] = json.loads(raw) if raw else {}
+    version = meta.get("format_version", 1)  # format 1 wrote none
+    if version not in LAYOUTS:
+        raise ValueError(
+            f"{path}: trial file format version {version}; this kneectl reads versions "
+            f"{min(LAYOUTS)}-{max(LAYOUTS)} (a newer kneectl wrote it: upgrade to read it)"
+        )
+    recipe = meta["columns"] if version > 1 else {c: {"of": c} for c, _ in FILE_COLUMNS.values()}
+    stored = {n: table.column(n).to_numpy() for n in table.column_names}
+    return from_file_columns(decode(stored, recipe, path))
 
 
 # --- one trial -----------------------------------------------------------------------------
@@ -259,6 +380,7 @@ def pack_trial(base: Path) -> Path:
     parquet = base.with_suffix(".parquet")
     write_parquet(parquet, rows, {k: info.get(k) for k in ("trial", "run", "version")})
     info["format"] = "parquet"
+    info["format_version"] = FORMAT_VERSION
     info["bytes"] = parquet.stat().st_size
     write_json(side, info)
     npy.unlink()

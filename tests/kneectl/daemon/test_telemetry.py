@@ -4,6 +4,8 @@ sidecars, packing, a killed trial, and the disk budget (no daemon: a ring fed by
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -234,3 +236,30 @@ def test_trials_that_end_every_second_share_one_packer(
     assert len(found) == 12 and all(t.info["format"] == "parquet" for t in found)
     assert 1 <= len(started) <= 3, [len(a) for a in started]
     assert all(a[1:3] == ["-n", "19"] for a in started)  # nice from the first instruction
+
+
+def test_packing_runs_in_its_own_process_and_writes_the_current_format(tmp_path: Path) -> None:
+    """The writer's process (the daemon's) never imports pyarrow: the encoding's CPU is spent
+    in the packer's process (nice 19), not beside the cycle."""
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from tests.kneectl.daemon import test_telemetry as t\n"
+        "from kneectl.daemon.layout import State\n"
+        f"w, loop = t.writer(Path({str(tmp_path)!r}))\n"
+        "t.feed(w, loop, t.script((0.2, State.READY), (1.0, State.ENABLED), (0.2, State.READY)))\n"
+        "w.close()\n"
+        "print('pyarrow' in sys.modules)\n"
+    )
+    root = Path(__file__).resolve().parents[3]
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True
+    )
+    assert done.stdout.strip() == "False", done.stderr
+    (t,) = trials.list_trials(tmp_path)
+    assert t.info["format"] == "parquet"
+    assert t.info["format_version"] == trials.FORMAT_VERSION
+    import pyarrow.parquet as pq
+
+    meta = json.loads(pq.read_table(t.base.with_suffix(".parquet")).schema.metadata[b"kneectl"])
+    assert meta["format_version"] == trials.FORMAT_VERSION
