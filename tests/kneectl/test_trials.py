@@ -34,7 +34,7 @@ def random_rows(n: int = 5000) -> np.ndarray:
     rows["missing"] = rng.integers(0, 8, n)
     rows["actual_deg"][:3] = [np.nan, np.inf, -np.inf]
     rows["z1_deg"][3:5] = [1e20, -1e20]  # z1 − actual + desired: past int64 (it wraps)
-    rows["desired_deg"][3:5] = [-1e20, 1e20]
+    rows["desired_deg"][3:5] = [1e20, -1e20]
     rows["rx_us"][5] = 3e9  # past int32: that column stays int64
     return rows
 
