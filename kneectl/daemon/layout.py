@@ -88,6 +88,9 @@ def state_mask(states: Iterable[int]) -> int:
 
 
 TORQUE_STATE_MASK = state_mask(TORQUE_STATES)
+# the states that ask the drive for torque (ENABLING too: the drive may be enabled before the
+# daemon sees it); after them, the torque is off only once the drive says so (Event.TORQUE_OFF)
+TORQUE_ASKED_MASK = state_mask((State.ENABLING, *TORQUE_STATES))
 
 
 class Command(IntEnum):
@@ -149,6 +152,10 @@ class Event(IntEnum):
     NMT = 5  # a: node, b: heartbeat state byte
     GAIT_CYCLE = 6  # a: cycle index (1-based), b: max |z1| rad in it
     MOTION_DONE = 7  # a: motion kind, b: final |e| rad
+    # the torque of an enable is off: the drive's statusword says torque-free and no state
+    # asks for torque (stages.note_torque_off); a: the cycle's enable count it ends (the
+    # torque marker of that enable may go), b: the drive's CiA 402 state
+    TORQUE_OFF = 8
 
 
 # which PDOs of this cycle's window are in (rx.got, rx.seen, measurement.got)
@@ -337,6 +344,8 @@ CYCLE_FIELDS = (  # the daemon's state machine (stages.take_command, drive_state
     # is withheld, so that its own consumer (0x1016) stops it; cleared by reset
     Field("master_silent", B1),
     Field("nmt_command", I8),  # an NMT command for the drive, sent this cycle (0: none)
+    Field("enables", I8),  # ENABLE commands taken
+    Field("torque_asked", B1),  # since the last one, the drive not yet seen torque-free
 )
 
 MOTION_FIELDS = (  # stages.take_command and run_motion

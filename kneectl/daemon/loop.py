@@ -157,6 +157,7 @@ def run_loop(  # pragma: no cover - jitted
             c.overrun_streak = 0
             tm.last_cycle_ok_ns = rpdo_ns
         stages.count_cycle(c, old_state, t_s, events)
+        stages.note_torque_off(m, c, t_s, events)
         tm.cycle = k
         tm.time_s = t_s
         tm.wake_latency_ns = woke - deadline

@@ -1,15 +1,16 @@
 """What the daemon keeps across restarts in its state directory (BRIEF §4): the latched fault
 and the torque marker.
 
-``fault.json``: the fault the cycle latched (code, reason, value, limit, error code, times),
-written when the event pump sees it and removed when a reset has brought the drive back to
-READY. ``torque-on.json``: written (and synced) before an enable is handed to the cycle,
-removed when the torque has gone off cleanly (disable, shutdown) or a fault has been written
-in its place. At start-up a fault file means FAULT with its reason; a marker without one
-means the last run ended while torque was on (kill -9, power loss, a crash): FAULT
-``unclean_shutdown``. An unreadable directory or a file that is not what this module wrote
-is a :class:`StateDirError`: the daemon refuses to start rather than start as if nothing had
-happened.
+``fault.json``: the first fault the cycle latched since the last reset (code, reason, value,
+limit, error code, times), written when the event pump sees it, later ones in its ``also``
+(service.with_later_fault), removed when a reset has brought the drive back to READY.
+``torque-on.json``: written (and synced) before an enable is handed to the cycle, removed
+only when the cycle has seen that enable's torque off (the drive torque-free, not braking:
+Event.TORQUE_OFF), never because a fault latched. At start-up a fault file means FAULT with
+its reason; a marker means the last run ended while torque was on (kill -9, power loss, a
+crash): ``unclean_shutdown``, the fault or beside the one in the file. An unreadable
+directory or a file that is not what this module wrote is a :class:`StateDirError`: the
+daemon refuses to start rather than start as if nothing had happened.
 
 Every write is atomic: a temporary file in the same directory, fsync, rename over the old
 one, fsync of the directory (so the rename itself survives a power loss). None of this runs

@@ -24,7 +24,7 @@ import can
 import canopen
 
 from kneectl import __version__
-from kneectl.bus import native
+from kneectl.bus import cia402, native
 from kneectl.bus.bringup import Bringup, BringupError
 from kneectl.bus.emcy import describe_error_code
 from kneectl.bus.layout import cycle_receive_cob_ids
@@ -44,7 +44,6 @@ from kneectl.daemon.layout import (
     RESULT_REFUSED_TARGET,
     SOCKET_COMMANDS,
     STATE_NAMES,
-    TORQUE_STATES,
     Command,
     Event,
     State,
@@ -69,7 +68,11 @@ __all__ = ["Daemon", "StartupError"]
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
+# stopped without the drive seen torque-free (a shutdown that gave up on a drive still
+# enabled or braking): the torque marker stays, the next start is in FAULT unclean_shutdown
+EXIT_TORQUE_NOT_OFF = 3
 MARKER_TOUCH_S = 1.0  # while torque is on, the torque marker's mtime is renewed this often
+ALSO_MAX = 16  # the later faults fault.json keeps in "also" (the latest)
 
 
 class _TolerantListener(can.Listener):
@@ -120,6 +123,9 @@ class Daemon:
         self.state: StateDir | None = None
         self._restored: dict[str, Any] | None = None  # the fault found at start-up
         self._restoring = 0  # that fault's code until the cycle's echo of it (not written again)
+        self._fault_file: dict[str, Any] | None = None  # what fault.json holds
+        # the cycle's enable count whose torque is not yet seen off (0: none; Event.TORQUE_OFF)
+        self._torque_enable = 0
         self._last_touch = 0.0
         self._lease: Lease | None = None
         self.log = get_logger(component="daemon")
@@ -230,9 +236,10 @@ class Daemon:
             self.state = StateDir(self.state_dir_path)
             fault = self.state.read_fault()
             marker = self.state.read_marker()
-            if marker is not None and fault is None:
-                fault = unclean_shutdown_fault(marker)
-                self.state.write_fault(fault)  # first: a crash now must not lose it
+            if marker is not None:  # first: a crash now must not lose it
+                fault = with_later_fault(fault, unclean_shutdown_fault(marker))
+                self.state.write_fault(fault)
+            self._fault_file = fault
             if marker is not None:
                 self.log.warning("torque marker of the last run found", **marker)
                 self.state.clear_marker()
@@ -250,8 +257,8 @@ class Daemon:
         if fault is None:
             return
         self._restored = fault
-        if self.loop.state() != State.READY:  # the cycle's own fault: the file stays too
-            return
+        if self.loop.state() != State.READY:
+            return  # the cycle's own fault stands; fault.json keeps this one first (also: it)
         self._restoring = int(fault["fault_code"])
         result = self.loop.command(
             Command.RESTORE_FAULT, float(fault["fault_code"]), float(fault["value"])
@@ -313,8 +320,7 @@ class Daemon:
                 self.log.error("control cycle ended unexpectedly", error=repr(self.loop.exit_error))
                 self.shutdown()
                 return EXIT_FAILURE
-        self.shutdown()
-        return EXIT_OK
+        return self.shutdown()
 
     def _tend_systemd(self) -> None:
         assert self.loop is not None
@@ -324,7 +330,7 @@ class Daemon:
             self._last_state = state
             self.notifier.status(self._status_line(st))
         now = time.monotonic()
-        if self.state and state in TORQUE_STATES and now - self._last_touch >= MARKER_TOUCH_S:
+        if self.state and self._torque_enable and now - self._last_touch >= MARKER_TOUCH_S:
             self.state.touch_marker()
             self._last_touch = now
         if now - self._last_watchdog >= self.notifier.watchdog_interval_s:
@@ -357,6 +363,8 @@ class Daemon:
                 fault = describe_fault(a, b, c, d)
                 self.log.error("fault", loop_time_s=t_s, **fault)
                 self._persist_fault(a, b, c, d, t_s)
+            elif kind == Event.TORQUE_OFF:
+                self._torque_off(a, int(b))
             elif kind == Event.COMMAND:
                 self.log.info(
                     "command taken",
@@ -403,7 +411,9 @@ class Daemon:
     # --- the state directory (kneectl/daemon/persist.py) ----------------------------------------
 
     def _persist_fault(self, code: int, value: float, error: int, limit: float, t_s: float) -> None:
-        """The fault latched, into the state directory; then the torque marker goes."""
+        """The fault latched, into the state directory: fault.json's first fault until a
+        reset, a later one in its ``also`` (:func:`with_later_fault`). The torque marker
+        stays until the drive is torque-free (Event.TORQUE_OFF): a FAULT brakes with torque."""
         if self.state is None:
             return
         if self._restoring and code == self._restoring:  # the restored one's echo: on disk
@@ -419,9 +429,10 @@ class Daemon:
             "time_utc": utc_text(now),
             "pid": os.getpid(),
         }
+        body = with_later_fault(self._fault_file, record)
         try:
-            self.state.write_fault(record)
-            self.state.clear_marker()
+            self.state.write_fault(body)
+            self._fault_file = body
         except OSError as exc:  # the fault stands in the cycle; only its record is lost
             self.log.error(
                 "could not write the fault to the state directory",
@@ -430,16 +441,28 @@ class Daemon:
             )
 
     def _persist_state(self, old: int, new: int) -> None:
-        """Torque off cleanly (READY, STOPPED): no marker; a reset done: no fault file."""
-        if self.state is None or new not in (State.READY, State.STOPPED):
+        """A reset done (RESETTING → READY): no fault file."""
+        if self.state is None or (old, new) != (State.RESETTING, State.READY):
+            return
+        try:
+            self.state.clear_fault()
+            self._fault_file = self._restored = None
+        except OSError as exc:
+            self.log.error("could not update the state directory", error=str(exc))
+
+    def _torque_off(self, enables: int, drive_state: int) -> None:
+        """The cycle saw the torque of its ``enables``-th enable off: the marker goes (unless
+        it belongs to a later enable, handed over since the cycle sent this)."""
+        self.log.info("torque off", enables=enables, drive_state=cia402.STATE_NAMES[drive_state])
+        if not self._torque_enable or enables < self._torque_enable:
+            return
+        self._torque_enable = 0
+        if self.state is None:
             return
         try:
             self.state.clear_marker()
-            if old == State.RESETTING:
-                self.state.clear_fault()
-                self._restored = None
         except OSError as exc:
-            self.log.error("could not update the state directory", error=str(exc))
+            self.log.error("could not remove the torque marker", error=str(exc))
 
     # --- requests ------------------------------------------------------------------------------
 
@@ -514,16 +537,21 @@ class Daemon:
         elif request.cmd == "jog":
             a0 = math.radians(float(args["target_deg"]))
             a1 = math.radians(float(args["speed_dps"]))
-        if command == Command.ENABLE and self.state is not None:
-            try:  # before the torque can come on: a crash from here on is found at the next start
-                self.state.mark_torque_on(os.getpid())
-            except OSError as exc:
-                return reply_error(
-                    "state_dir", f"enable: cannot write the torque marker: {exc}", request.id
-                )
+        if command == Command.ENABLE:
+            enables = int(self.loop.snapshot()["cycle"]["enables"]) + 1  # this one's count
+            if self.state is not None:
+                try:  # before the torque can come on: a crash from now is found at the next start
+                    self.state.mark_torque_on(os.getpid())
+                except OSError as exc:
+                    return reply_error(
+                        "state_dir", f"enable: cannot write the torque marker: {exc}", request.id
+                    )
         result = self.loop.command(command, a0, a1)
-        if command == Command.ENABLE and not result.accepted and self.state is not None:
-            self.state.clear_marker()
+        if command == Command.ENABLE:
+            if result.accepted or not result.result:  # taken, or perhaps later: marker stays
+                self._torque_enable = enables
+            elif self.state is not None and not self._torque_enable:  # refused: no torque
+                self.state.clear_marker()
         if not result.accepted:
             now = self.status()["state"]
             kind = {RESULT_REFUSED_STATE: "state", RESULT_REFUSED_TARGET: "out_of_range"}.get(
@@ -589,6 +617,11 @@ class Daemon:
                 for key in ("text", "value", "code", "limit_value", "time_utc"):
                     fault[key] = restored.get(key)
                 fault["restored"] = True
+            first = self._fault_file
+            if first is not None and first["fault_code"] != fault["reason_code"]:
+                # fault.json's first fault, not reset (a start-up that faulted on its own, a
+                # reset that faulted again): the operator sees it beside the cycle's
+                fault["first"] = {k: first.get(k) for k in ("reason", "text", "time_utc")}
             fault.pop("reason_code")
         return {
             "state": fields.pop("state"),
@@ -604,8 +637,10 @@ class Daemon:
 
     # --- stopping ------------------------------------------------------------------------------
 
-    def shutdown(self) -> None:
-        """Torque off, nodes to pre-operational, telemetry flushed, socket removed."""
+    def shutdown(self) -> int:
+        """Torque off, nodes to pre-operational, telemetry flushed, socket removed. The exit
+        status: EXIT_TORQUE_NOT_OFF if the drive was not seen torque-free after an enable
+        (the torque marker stays: the next start is in FAULT unclean_shutdown)."""
         self.notifier.stopping()
         if self.loop is not None and self.loop.running:
             self.loop.command(Command.SHUTDOWN, timeout_s=0.5)
@@ -614,8 +649,18 @@ class Daemon:
             if not self.loop.join(1.0 + dm.stop_duration_s + 2 * dm.state_timeout_s):
                 self.loop.stop_now()
                 self.loop.join(1.0)
+        status = EXIT_OK
         if self.loop is not None:
             self._pump_events()
+            if self._torque_enable:
+                drive = cia402.STATE_NAMES[int(self.loop.snapshot()["measurement"]["drive_state"])]
+                self.log.error(
+                    "stopped without the drive torque-free: the torque marker stays, the next "
+                    "start is in FAULT unclean_shutdown",
+                    drive_state=drive,
+                    exit_status=EXIT_TORQUE_NOT_OFF,
+                )
+                status = EXIT_TORQUE_NOT_OFF
             try:
                 network = canopen.Network(open_bus(self.bus_spec))
                 network.connect()
@@ -637,7 +682,8 @@ class Daemon:
             self.server.close()
         if self.state is not None:
             self.state.close()
-        self.log.info("stopped")
+        self.log.info("stopped", exit_status=status)
+        return status
 
 
 def _fault(cycle: Any) -> dict[str, object]:
@@ -681,6 +727,16 @@ def unclean_shutdown_fault(marker: dict[str, Any]) -> dict[str, Any]:
         "time_utc": utc_text(alive_s),
         "pid": marker.get("pid"),
     }
+
+
+def with_later_fault(kept: dict[str, Any] | None, fault: dict[str, Any]) -> dict[str, Any]:
+    """What fault.json holds once ``fault`` has latched: ``fault`` if no fault is kept; else
+    the kept one (the first since the last reset, the operator's to read) with ``fault``
+    added to its ``also`` list (the latest ALSO_MAX): a later fault never hides it."""
+    if kept is None:
+        return fault
+    later = {k: v for k, v in fault.items() if k not in ("format", "also")}
+    return {**kept, "also": [*kept.get("also", []), later][-ALSO_MAX:]}
 
 
 def configured(

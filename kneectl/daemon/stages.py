@@ -14,7 +14,8 @@ kneectl/daemon/loop.py calls :func:`take_frame`, then :func:`run_stages` (2-8), 
 7. :func:`control`: one controller step (kneectl/control/kernel.py) when torque is on;
 8. :func:`torque_output`: u → the per mille that RPDO1 carries (0, and FAULT, if anything
    it comes from is not finite);
-9. :func:`count_cycle` and :func:`publish`: the state event, telemetry and status.
+9. :func:`count_cycle`, :func:`note_torque_off` and :func:`publish`: the state event, the
+   end of an enable's torque, telemetry and status.
 
 Records (kneectl/daemon/layout.py): ``p`` params, ``rx``, ``m`` measurement, ``c`` cycle,
 ``mo`` motion, ``o`` output, ``tm`` timing; ``ctl`` the controller's arrays. Each stage is
@@ -78,6 +79,7 @@ from kneectl.daemon.layout import (
     RESULT_ACCEPTED,
     RESULT_REFUSED_STATE,
     RESULT_REFUSED_TARGET,
+    TORQUE_ASKED_MASK,
     TORQUE_STATE_MASK,
     Command,
     Controller,
@@ -100,6 +102,7 @@ __all__ = [
     "follow_torque",
     "latch_fault",
     "measure",
+    "note_torque_off",
     "publish",
     "push_event",
     "run_motion",
@@ -444,6 +447,8 @@ def take_command(  # pragma: no cover - jitted
         if cmd == Command.ENABLE:
             c.state = State.ENABLING
             c.state_cycles = 0
+            c.enables += 1
+            c.torque_asked = True  # until the drive says torque-free (note_torque_off)
         elif cmd == Command.DISABLE:
             c.state = State.DISABLING
             c.state_cycles = 0
@@ -888,6 +893,23 @@ def count_cycle(  # pragma: no cover - jitted
     else:
         c.state_cycles += 1
     c.cycles += 1
+
+
+@njit(cache=True, nogil=True)
+def note_torque_off(  # pragma: no cover - jitted
+    m: Record, c: Record, t_s: float, events: Ring
+) -> None:
+    """The end of an enable's torque, once: no state asks for torque any more and the drive's
+    last statusword says torque-free (not QUICK STOP ACTIVE: it brakes with torque). Until
+    this event the torque marker stays (kneectl/daemon/persist.py): a FAULT braking the leg,
+    or a shutdown that gave up on a drive still enabled, has not taken the torque off."""
+    if (
+        c.torque_asked
+        and (TORQUE_ASKED_MASK >> c.state) & 1 == 0
+        and (TORQUE_FREE >> m.drive_state) & 1 != 0
+    ):
+        c.torque_asked = False
+        push_event(events, t_s, Event.TORQUE_OFF, c.enables, m.drive_state, 0, 0.0)
 
 
 @njit(cache=True, nogil=True)

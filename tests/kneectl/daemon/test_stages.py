@@ -665,6 +665,39 @@ def test_sigterm_in_a_gait_runs_the_stop_then_quick_stops_then_takes_the_torque_
     assert rig.c["state"] == State.STOPPED
 
 
+def _torque_off_events(rig: Rig, state: State, drive_state: int) -> list[tuple[int, int]]:
+    rig.c["state"] = state
+    rig.m["drive_state"] = drive_state
+    stages.note_torque_off(rig.m, rig.c, 1.0, rig.events)
+    return [(int(e["a"]), int(e["b"])) for e in rig.event_rows(Event.TORQUE_OFF)]
+
+
+def test_the_torque_of_an_enable_is_off_only_once_the_drive_says_torque_free(rig: Rig) -> None:
+    """Event.TORQUE_OFF ends the torque marker (kneectl/daemon/persist.py): not while a FAULT
+    brakes the leg in QUICK STOP ACTIVE (torque on), not at a shutdown that gave up on a drive
+    still enabled; once, when the drive is torque-free and no state asks for torque."""
+    assert _torque_off_events(rig, State.READY, SO) == []  # no enable: nothing to end
+    rig.c["state"] = State.READY
+    assert _command(rig, Command.ENABLE) == RESULT_ACCEPTED
+    assert (rig.c["enables"], rig.c["torque_asked"]) == (1, True)
+    assert _torque_off_events(rig, State.ENABLING, SO) == []  # asked: on at any moment
+    assert _torque_off_events(rig, State.RUNNING, OE) == []
+    assert _torque_off_events(rig, State.FAULT, OE) == []
+    assert _torque_off_events(rig, State.FAULT, QSA) == []  # braking with torque
+    assert _torque_off_events(rig, State.FAULT, SOD) == [(1, SOD)]
+    assert _torque_off_events(rig, State.RESETTING, DFAULT) == [(1, SOD)]  # once
+    rig.c["state"] = State.READY
+    assert _command(rig, Command.ENABLE) == RESULT_ACCEPTED  # the second enable
+    _torque_off_events(rig, State.ENABLED, OE)
+    timeout = int(rig.p["state_timeout_cycles"])
+    assert _walk(rig, State.SHUTTING_DOWN, OE, state_cycles=timeout + 1)[1] == State.STOPPED
+    assert _torque_off_events(rig, State.STOPPED, OE) == [(1, SOD)]  # still enabled: not off
+    assert rig.c["torque_asked"]
+    rig.c["state"] = State.DISABLING
+    assert _walk(rig, State.DISABLING, SO)[1] == State.READY
+    assert _torque_off_events(rig, State.READY, SO) == [(1, SOD), (2, SO)]
+
+
 def test_reset_makes_the_rising_edge_then_walks_to_switched_on(rig: Rig) -> None:
     seq = [_walk(rig, State.RESETTING, DFAULT, state_cycles=i)[0] for i in range(2)]
     assert seq == [0x00, 0x80]  # bit 7 low, then high
