@@ -38,7 +38,9 @@ trajectory:
     min_angle_deg: 0.0          # paper section 2: 0-60° range of motion
     max_angle_deg: 60.0
     harmonics: 8
-    max_speed_kph: 2.0          # no gait faster than this, whoever wears it; and ...
+    max_speed_kph: 1.35         # no gait faster than this, whoever wears it: 1.35 km/h peaks
+                                # at 159 °/s, inside 0.8 × velocity_max_dps = 160 °/s (BRIEF §4;
+                                # 1.37 km/h would not be); and ...
     limit_fraction: 0.8         # ... none whose predicted peak torque or knee speed passes
                                 # 0.8 of limits.torque_max_nm / velocity_max_dps (wearer below)
   jog:

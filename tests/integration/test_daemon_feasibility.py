@@ -17,6 +17,9 @@ from tests.busutil import SimProcess
 from tests.integration.daemon_util import DaemonProcess, running_daemon
 
 HOLD_S = 0.5  # how long the knee is watched after the refusal
+# max_speed_kph (1.35) lifted: the admission's torque and knee speed, not the socket's cap on
+# the speed, must refuse 1.5 km/h in the first two tests (the cap: the third)
+ABOVE_THE_CAP = {"trajectory.gait.max_speed_kph": 2.0}
 
 
 def refused_and_still(
@@ -48,7 +51,7 @@ def test_a_gait_above_the_axis_torque_is_refused_naming_the_highest_speed(
 ) -> None:
     """Subject A (the shipped wearer) at 1.5 km/h: the predicted peak torque is above 0.8 of
     limits.torque_max_nm."""
-    with running_daemon(firmware_sim.spec, tmp_path) as daemon:
+    with running_daemon(firmware_sim.spec, tmp_path, edits=ABOVE_THE_CAP) as daemon:
         reply = refused_and_still(daemon, 1.5)
     expected = admit_gait(load_config(tmp_path / "kneectl.yaml"), 1.5)
     assert not expected.admissible and expected.limited_by == "torque"
@@ -67,7 +70,7 @@ def test_a_gait_above_the_knee_speed_limit_is_refused(
 ) -> None:
     """The exoskeleton alone at 1.5 km/h: the desired peak knee speed is above 0.8 of
     limits.velocity_max_dps."""
-    edits = {"wearer.worn": False}
+    edits = {"wearer.worn": False, **ABOVE_THE_CAP}
     with running_daemon(firmware_sim.spec, tmp_path, edits=edits) as daemon:
         reply = refused_and_still(daemon, 1.5)
     expected = admit_gait(load_config(tmp_path / "kneectl.yaml"), 1.5)
@@ -81,6 +84,6 @@ def test_a_gait_above_the_configured_top_speed_is_refused(
     firmware_sim: SimProcess, tmp_path: Path
 ) -> None:
     with running_daemon(firmware_sim.spec, tmp_path) as daemon:
-        reply = refused_and_still(daemon, 2.5, infeasible=False)
+        reply = refused_and_still(daemon, 1.4, infeasible=False)
     assert reply["error"] == "out_of_range"
-    assert "max" in reply["message"] or "(0, 2]" in reply["message"], reply
+    assert "speed_kph must be in (0, 1.35]" in reply["message"], reply

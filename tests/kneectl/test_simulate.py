@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kneectl.config import Config, load_config
+from kneectl.config import Config, load_config, replace
 from kneectl.control.feasibility import admit_gait
 from kneectl.plant import K_INERTIA, plant_vector
 from kneectl.plotting import FIGURE_FILES
@@ -36,7 +36,11 @@ SPEEDS_KPH = (0.5, 1.0, 1.5, 2.0)
 
 @pytest.fixture(scope="module")
 def cfg() -> Config:
-    return load_config()
+    shipped = load_config()
+    # max_speed_kph (1.35) lifted: the refusals of 1.5 and 2 km/h here must come from the
+    # torque and the knee speed, not from the cap (the cap: test_feasibility.py)
+    return replace(shipped, trajectory=replace(shipped.trajectory, gait=replace(
+        shipped.trajectory.gait, max_speed_kph=2.0)))
 
 
 def test_it_learns_the_model_error(cfg: Config) -> None:

@@ -25,8 +25,27 @@ BARE = WearerConfig(worn=False, height_m=1.75, mass_kg=75.0)
 
 
 @pytest.fixture(scope="module")
-def cfg() -> Config:
+def shipped() -> Config:
     return load_config()
+
+
+@pytest.fixture(scope="module")
+def cfg(shipped: Config) -> Config:
+    # max_speed_kph lifted above the criteria: the torque and the knee speed must bind here
+    return replace(shipped, trajectory=replace(shipped.trajectory, gait=replace(
+        shipped.trajectory.gait, max_speed_kph=2.0)))
+
+
+def test_the_shipped_top_speed_is_admissible_inside_the_margin(shipped: Config) -> None:
+    """etc/kneectl.yaml's max_speed_kph is a gait the admission takes, for the exoskeleton
+    alone and for the configured wearer: its peak knee speed within 0.8 × the velocity
+    limit (BRIEF §4), its peak torque within 0.8 × the torque limit."""
+    top = shipped.trajectory.gait.max_speed_kph
+    for who in (BARE, shipped.wearer):
+        a = admit_gait(shipped, top, who)
+        assert a.admissible, a.reason
+        assert a.load.peak_velocity_dps <= 0.8 * shipped.limits.velocity_max_dps
+        assert a.load.peak_torque_nm <= 0.8 * shipped.limits.torque_max_nm
 
 
 def wearer(cfg: Config, name: str) -> WearerConfig:

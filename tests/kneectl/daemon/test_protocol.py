@@ -84,7 +84,7 @@ BAD_REQUESTS: dict[str, tuple[bytes, str, str]] = {
     "gait speed above the limit": (
         b'{"cmd": "gait", "speed_kph": 5, "cycles": 3}',
         "out_of_range",
-        "speed_kph must be in (0, 2]",
+        "speed_kph must be in (0, 1.35]",
     ),
     "negative gait speed": (
         b'{"cmd": "gait", "speed_kph": -1, "cycles": 3}',
@@ -137,9 +137,9 @@ def test_there_are_at_least_15_kinds_of_bad_input() -> None:
         (b'{"cmd": "enable", "id": 7}', "enable", {}),
         (b'{"cmd": "gait", "speed_kph": 1, "cycles": 3}', "gait", {"speed_kph": 1.0, "cycles": 3}),
         (
-            b'{"cmd": "gait", "speed_kph": 1.5, "cycles": 3.0}',
+            b'{"cmd": "gait", "speed_kph": 1.3, "cycles": 3.0}',
             "gait",
-            {"speed_kph": 1.5, "cycles": 3},
+            {"speed_kph": 1.3, "cycles": 3},
         ),
         (b'{"cmd": "jog", "target_deg": 30}', "jog", {"target_deg": 30.0, "speed_dps": 30.0}),
         (b'{"cmd": "keepalive"}', "keepalive", {}),
