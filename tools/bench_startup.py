@@ -16,7 +16,14 @@ the time to exit 0.
 working directory); ``--baseline`` a second one whose runs alternate with the first's, for a
 comparison in one run on a machine whose load comes and goes. The config is
 etc/kneectl.yaml with the bench profile's tolerances (etc/kneectl-bench.yaml: this machine's
-stalls), on a fresh udp_multicast group unless ``--bus`` says otherwise. Markdown on stdout.
+stalls), on a fresh udp_multicast group unless ``--bus`` says otherwise; each run has a state
+directory of its own (no fault latched by another run, or by another daemon on the machine, in
+the config's /var/lib/kneectl). Markdown on stdout.
+
+The daemon's Python modules are read from their byte code where it exists (a release as
+tools/install makes it is byte-compiled); the tool writes none (``PYTHONDONTWRITEBYTECODE``),
+so a source checkout is timed as it is: ``python -m compileall kneectl firmware_sim`` first
+for a release's figures.
 """
 
 from __future__ import annotations
@@ -148,6 +155,7 @@ def one_run(
         python, "-m", "kneectl", "run", "--config", str(config), "--bus", bus,
         "--socket", str(work / f"control-{label}.sock"),
         "--telemetry-dir", str(work / "telemetry"), "--log-format", "json",
+        "--state-dir", str(work / f"state-{label}"),
     ]  # fmt: skip
     cold = not any(cache.rglob("*.nbi")) if cache.exists() else True
     with notify_socket(notify_path) as sock, log.open("wb") as out:
