@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import socket
 import sys
 import time
 from pathlib import Path
@@ -22,10 +23,23 @@ __all__ = ["warm_daemon"]
 
 def warm_daemon(config: Path | None = None) -> float:
     """Compile the cycle for the arrays the daemon would give it; seconds it took."""
-    from kneectl.config import load_config
-    from kneectl.daemon.engine import compile_cycle
+    import numpy as np
 
-    return compile_cycle(load_config(config))
+    from kneectl.bus import native
+    from kneectl.bus.frames import WIRE_UDP_MULTICAST
+    from kneectl.config import load_config
+    from kneectl.daemon.engine import ControlLoop
+
+    cfg = load_config(config)
+    # a socket only for its descriptor: nothing is sent, bound or joined
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    bus = native.BusSocket(
+        sock, WIRE_UDP_MULTICAST, np.zeros(16, np.uint8), np.zeros(8, np.uint8), "warm-up"
+    )
+    try:
+        return ControlLoop(cfg, bus).compile()
+    finally:
+        sock.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -98,19 +98,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     # (docs/deployment.md). Daemon.start freezes them and turns it back on before the cycle
     # starts.
     gc.disable()
+    from kneectl.bus.spec import BusSpecError
     from kneectl.config import load_config
-    from kneectl.daemon.preload import CyclePreload
-
-    cfg = load_config(args.config)  # a bad file stops here, before the bus is touched
-    # numba, its CPU target and the cycle from its cache, on a thread while this one imports
-    # the bus's side and brings the bus up; Daemon.start joins it before it builds the cycle
-    preload = CyclePreload(cfg).start()
-    from kneectl.bus.spec import BusSpecError  # python-can, while that thread imports numba
+    from kneectl.daemon.service import Daemon, StartupError, configured
     from kneectl.logs import configure_logging, get_logger
 
-    configure_logging(None if args.log_format == "auto" else args.log_format == "json")
-    from kneectl.daemon.service import Daemon, StartupError, configured
-
+    cfg = load_config(args.config)  # a bad file stops here, before the bus is touched
     try:
         cfg, spec, socket_path, telemetry_dir, state_dir = configured(
             cfg, args.bus, args.socket, args.telemetry_dir, args.state_dir
@@ -118,6 +111,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     except BusSpecError as exc:
         print(f"kneectl run: {exc}", file=sys.stderr)
         return 2
+    configure_logging(None if args.log_format == "auto" else args.log_format == "json")
     if args.bus_log is not None:
         from kneectl.daemon.buslog import BusLogError, check_path
 
@@ -126,7 +120,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         except BusLogError as exc:
             print(f"kneectl run: {exc}", file=sys.stderr)
             return 2
-    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir, args.bus_log, preload)
+    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir, args.bus_log)
     try:
         daemon.start()
     except StartupError as exc:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -19,7 +18,7 @@ import numba
 import numpy as np
 
 from kneectl.bus import native
-from kneectl.bus.frames import FRAME_SIZE, WIRE_UDP_MULTICAST
+from kneectl.bus.frames import FRAME_SIZE
 from kneectl.config import Config, DaemonConfig
 from kneectl.control import trajectory
 from kneectl.control.kernel import ControllerArrays
@@ -53,7 +52,6 @@ __all__ = [
     "CommandResult",
     "ControlLoop",
     "RealtimeSetup",
-    "compile_cycle",
     "controller_arrays",
     "cycle_records",
     "loop_parameters",
@@ -200,23 +198,6 @@ def realtime_setup(dm: DaemonConfig) -> RealtimeSetup:
         except OSError as exc:
             rt.warnings.append(f"could not pin the cycle thread to CPU {dm.cpu}: {exc.strerror}")
     return rt
-
-
-def compile_cycle(cfg: Config) -> float:
-    """Compile the cycle (or load it from numba's cache) before there is a bus: the
-    installer's warm-up (kneectl/warm.py) and the daemon's start-up, while the bus comes up
-    (kneectl/daemon/preload.py). numba compiles for the types of the arrays a ControlLoop
-    passes, not for their contents: a socket that is only a descriptor (nothing bound, joined
-    or sent) stands in for the bus's, and the daemon's ControlLoop.compile then finds the
-    cycle compiled. Seconds it took."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    bus = native.BusSocket(
-        sock, WIRE_UDP_MULTICAST, np.zeros(16, np.uint8), np.zeros(8, np.uint8), "stand-in"
-    )
-    try:
-        return ControlLoop(cfg, bus).compile()
-    finally:
-        sock.close()
 
 
 @dataclass(frozen=True)

@@ -2,9 +2,8 @@
 
 Order (issue 4): the config is validated before the bus is touched; then the bus, NMT reset
 and boot-ups, identity, PDO mappings, heartbeats, mode and limits by SDO (each read back);
-the cycle is compiled (on a thread since the config loaded, joined here before the cycle is
-built: kneectl/daemon/preload.py), then started (SYNC and the master heartbeat); NMT start;
-the cycle walks the drive to SWITCHED ON; READY. SIGTERM or SIGINT: the cycle takes the torque off,
+the cycle is compiled, then started (SYNC and the master heartbeat); NMT start; the cycle
+walks the drive to SWITCHED ON; READY. SIGTERM or SIGINT: the cycle takes the torque off,
 the nodes go to pre-operational, the daemon exits 0.
 """
 
@@ -53,7 +52,6 @@ from kneectl.daemon.layout import (
 )
 from kneectl.daemon.notify import Notifier
 from kneectl.daemon.persist import StateDir, StateDirError, utc_text
-from kneectl.daemon.preload import CyclePreload
 from kneectl.daemon.protocol import (
     LEASE_S,
     ProtocolError,
@@ -113,10 +111,8 @@ class Daemon:
         telemetry_dir: Path,
         state_dir: Path | None = None,
         bus_log: Path | None = None,
-        preload: CyclePreload | None = None,
     ) -> None:
         self.cfg = cfg
-        self.preload = preload  # the cycle's compile on a thread, joined before the cycle is built
         self.bus_spec = bus
         self.socket_path = socket_path
         self.telemetry_dir = telemetry_dir
@@ -183,8 +179,6 @@ class Daemon:
             bringup.verify_identity()
             bringup.configure()
             receive = cycle_receive_cob_ids(cfg.bus.drive_node_id, cfg.bus.sensor_node_id)
-            if self.preload is not None:  # finished before anything of the cycle exists
-                self.log.info("cycle preloaded", seconds=round(self.preload.join(), 3))
             sock = native.open_bus_socket(self.bus_spec, receive)
             self.loop = ControlLoop(cfg, sock)
             compile_s = self.loop.compile()
