@@ -12,8 +12,15 @@ through this model (on by default; ``firmware-sim --no-wire-time`` turns it off)
   data, and it makes the cycle's wire time a constant the config check, the tests and the
   benchmark can use (``cycle_wire_ns``);
 * the bus is free again when the last frame's bits end (``bus_free_ns``); every frame heard
-  (received from another node: SYNC, RPDOs, heartbeats, anything) occupies it from when it
-  arrived, after the frame before it;
+  (received from another node: SYNC, RPDOs, heartbeats, anything) had the bus until it
+  arrived, as a receiver on a real bus gets a frame with its last bit: it ended when it came,
+  or, if a frame of ours was still on the (modelled) wire, one bit time after that one. Not
+  from its arrival on: the transport (udp_multicast ~100-150 µs a datagram here) already
+  delivered it late, and counting its bits again after that put the master's RPDO1 into the
+  next SYNC's time, each late answer making the next one late (bursts of answers ~300 µs
+  late for 60-100 ms, issue 12). Where the transport is faster than the wire (vcan, a few
+  µs), a frame heard on an idle bus is taken to have started up to its bit time before it
+  was sent: the model is optimistic by at most that, on received frames only;
 * frames waiting to be sent arbitrate as on CAN: when the bus becomes free, the lowest
   COB-ID among those ready goes next (equal COB-IDs in the order queued), and once it has
   started nothing pre-empts it. It is handed to the socket when its last bit would have
@@ -63,12 +70,13 @@ def cycle_wire_ns(bitrate: int, data_bytes: tuple[int, ...]) -> int:
 
 @cyclic
 def heard(cycle: np.ndarray, now_ns: int, dlc: int, extended: bool) -> None:  # pragma: no cover
-    """A frame from another node arrived: it had the bus after the frame before it."""
+    """A frame from another node arrived: its last bit was on the wire by now, or, if one of
+    ours held the bus then, right after that one's."""
     c = cycle[0]
     t = frame_ns(c.bitrate, frame_bits(dlc, extended))
     c.bus_busy_ns += t
     if c.wire_model:
-        c.bus_free_ns = max(c.bus_free_ns, now_ns) + t
+        c.bus_free_ns = max(c.bus_free_ns + t, now_ns)
 
 
 @cyclic

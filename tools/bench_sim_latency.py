@@ -20,8 +20,8 @@ whole set ``--rounds`` times, alternating, so all see the same load:
   compiled cycle), taken from git into out/ and run from there, at the same SCHED_FIFO
   priority as the compiled one;
 * **compiled firmware_sim** with ``--no-wire-time``, and with the wire model (the default),
-  whose latency includes the wire time of the SYNC and the three TPDOs at ``bus.bitrate``
-  (firmware_sim/wire.py): the table also gives it minus that.
+  whose latency includes the wire time of the three TPDOs at ``bus.bitrate`` (the SYNC had
+  the bus before it came, firmware_sim/wire.py): the table also gives it minus that.
 
 Also the SDO expedited upload round trip (0x1000) of each simulator, and the compiled SYNC
 path's own work in this process (``cycle._on_sync`` on an offline simulator, no I/O).
@@ -380,7 +380,7 @@ def markdown(paths: list[Path]) -> str:
                        f"{x['p99.9_us']} | {x['max_us']} | {x['missing']} "
                        f"({x['longest_missing_run']}) | {sdo_text} |")
         out.append("")
-        out.append(f"wire time of SYNC + 3 TPDOs: {r['verdict']['wire_time_us']} µs\n")
+        out.append(f"wire time of the 3 TPDOs: {r['verdict']['wire_time_us']} µs\n")
         out.append("| round | compiled p99 / echo | / Python path | compiled + wire, p99 minus "
                    "the wire time / echo | / Python path | goals met |")
         out.append("|---|---|---|---|---|---|")
@@ -443,7 +443,9 @@ def main() -> int:
             result["round"] = k
             runs.append(result)
             print(json.dumps(result), file=sys.stderr)
-    wire_us = cycle_wire_ns(cfg.bus.bitrate, (0, *TPDO_BYTES)) * 1e-3
+    # the three TPDOs' bits: the SYNC's were on the wire before the simulator got it
+    # (firmware_sim/wire.py), and its transport is in the echo's figure as well
+    wire_us = cycle_wire_ns(cfg.bus.bitrate, TPDO_BYTES) * 1e-3
     result = {
         "command": " ".join(["python", "tools/bench_sim_latency.py", *sys.argv[1:]]),
         "machine": machine(spec),

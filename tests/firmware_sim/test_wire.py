@@ -72,6 +72,27 @@ def test_a_frame_heard_meanwhile_takes_the_bus_after_the_one_on_it() -> None:
     assert bus.drain(60 * US) == [(0x181, 135 * US), (0x182, 325 * US)]  # 135 + 95 + 95
 
 
+def test_a_frame_heard_on_an_idle_bus_had_it_before_it_came() -> None:
+    """A receiver gets a frame with its last bit: a SYNC that comes when the bus has long been
+    free ended then, and the answer starts at once (not after the SYNC's 55 µs once more: the
+    transport delivered it late already)."""
+    bus = Bus()
+    wire.heard(bus.cycle, 5000 * US, 0, False)  # the bus idle since t = 0
+    assert bus.cycle[0]["bus_free_ns"] == 5000 * US
+    bus.queue_frame(0x181, 8, 5000 * US)
+    assert bus.drain(5000 * US) == [(0x181, 5135 * US)]
+
+
+def test_a_late_rpdo_does_not_push_the_next_syncs_answer() -> None:
+    """The master's RPDO1 heard 950 µs after a SYNC, the next SYNC 100 µs later: the answer
+    to it starts at that SYNC, as on a real bus (the RPDO was over when it came)."""
+    bus = Bus()
+    wire.heard(bus.cycle, 950 * US, 4, False)  # RPDO1, late
+    wire.heard(bus.cycle, 1050 * US, 0, False)  # the next SYNC
+    bus.queue_frame(0x181, 8, 1050 * US)
+    assert bus.drain(1050 * US) == [(0x181, 1185 * US)]
+
+
 def test_a_late_cycle_sends_at_once_on_the_times_the_bus_would_have_had() -> None:
     bus = Bus()
     wire.heard(bus.cycle, 0, 0, False)
@@ -108,5 +129,6 @@ def test_the_cycle_answers_a_sync_no_sooner_than_the_wire_allows(wire_time: bool
             answers.append((time.perf_counter() - t0, [s.cob_id for s in sent]))
         for took_s, cobs in answers:
             assert cobs == [0x181, 0x182, 0x281]
-            if wire_time:  # a lower bound: no earlier than the bits take
-                assert took_s >= cycle_answer_wire_s(1_000_000)
+            if wire_time:  # a lower bound: no earlier than the three TPDOs' bits take (the
+                # SYNC's were on the wire before it came)
+                assert took_s >= wire.cycle_wire_ns(1_000_000, (8, 4, 4)) * 1e-9
