@@ -16,11 +16,12 @@ through this model (on by default; ``firmware-sim --no-wire-time`` turns it off)
   arrived, as a receiver on a real bus gets a frame with its last bit: it ended when it came,
   or, if a frame of ours was still on the (modelled) wire, one bit time after that one. Not
   from its arrival on: the transport (udp_multicast ~100-150 µs a datagram here) already
-  delivered it late, and counting its bits again after that put the master's RPDO1 into the
-  next SYNC's time, each late answer making the next one late (bursts of answers ~300 µs
-  late for 60-100 ms, issue 12). Where the transport is faster than the wire (vcan, a few
-  µs), a frame heard on an idle bus is taken to have started up to its bit time before it
-  was sent: the model is optimistic by at most that, on received frames only;
+  delivered it late, and counting its bits again after that could put the master's RPDO1
+  into the next SYNC's time, each late answer making the next one late (one cause of the
+  bursts of late answers of issue 12; docs/firmware_sim.md has the before/after). Where the
+  transport is faster than the wire (vcan, a few µs), a frame heard on an idle bus is taken
+  to have started up to its bit time before it was sent: the model is optimistic by at most
+  that, on received frames only;
 * frames waiting to be sent arbitrate as on CAN: when the bus becomes free, the lowest
   COB-ID among those ready goes next (equal COB-IDs in the order queued), and once it has
   started nothing pre-empts it. It is handed to the socket when its last bit would have
