@@ -29,6 +29,7 @@ NMT = 0x000
 DRIVE_TPDO1, DRIVE_TPDO2, SENSOR_TPDO1 = 0x181, 0x281, 0x182
 DRIVE_RPDO1 = 0x201
 DRIVE_EMCY, SENSOR_EMCY = 0x081, 0x082
+TPDO_BASES = (0x180, 0x280, 0x380, 0x480)  # TPDO1-4, + node-id
 DRIVE_HEARTBEAT, SENSOR_HEARTBEAT = 0x701, 0x702
 MASTER_HEARTBEAT = 0x77F
 DEFAULT_TPDOS = (DRIVE_TPDO1, DRIVE_TPDO2, SENSOR_TPDO1)
@@ -162,11 +163,12 @@ class Master:
         dropped SDO answers (a second socket with a filter saw all 80 of 80 answers, canopen
         missed 1-3 of them, in 3 of 6 probe runs). On SocketCAN the kernel filters; elsewhere
         python-can does, after the datagram was read."""
-        self.bus.set_filters([
-            {"can_id": cob, "can_mask": mask, "extended": False}
-            for cob, mask in ((0x081, 0x7FF), (0x082, 0x7FF), (0x180, 0x780), (0x280, 0x780),
-                              (0x380, 0x780), (0x480, 0x780), (0x580, 0x780), (0x700, 0x780))
-        ])
+        exact = [(cob, 0x7FF) for cob in (DRIVE_EMCY, SENSOR_EMCY)]
+        any_node = [(base, 0x780) for base in (*TPDO_BASES, 0x580, 0x700)]  # SDO, heartbeats
+        filters: list[can.typechecking.CanFilter] = [
+            {"can_id": cob, "can_mask": mask} for cob, mask in (*exact, *any_node)
+        ]
+        self.bus.set_filters(filters)
         try:
             yield
         finally:
@@ -176,7 +178,7 @@ class Master:
         """Until no TPDO came for ``quiet_s``: after SYNCs this master did not wait on (a
         kernel-timed ``network.sync``), so that answers still on their way are not taken for
         the next ``cycle``'s (one late TPDO2 shifts every later cycle's by one SYNC)."""
-        tpdos = {0x180 + 0x100 * k + node for k in range(4) for node in (1, 2)}
+        tpdos = {base + node for base in TPDO_BASES for node in (1, 2)}
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             mark = self.recorder.mark()

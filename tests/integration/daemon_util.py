@@ -129,14 +129,19 @@ def within_envelope(edits: dict[str, Any], period_s: float) -> dict[str, Any]:
     return out
 
 
+def heartbeat_ms_at(period_s: float) -> int:
+    """The master's and the nodes' heartbeat period at the test period: the exoskeleton's
+    10 ms scaled with it, at most SLOW_HEARTBEAT_MS."""
+    return min(max(10, round(10 * period_s / 0.001)), max(10, SLOW_HEARTBEAT_MS))
+
+
 def exoskeleton_consumer_ms(period_s: float) -> int:
     """The drive's heartbeat consumer of etc/kneectl.yaml (50 ms) as a test at ``period_s``
     may run it: at the vcan stages' slow periods the master's heartbeat is up to
     SLOW_HEARTBEAT_MS (50 ms) and the consumer must be longer than that (kneectl/config.py),
     so there it is two of those periods (100 ms at 5 ms), within the envelope's 200 ms."""
     shipped = load_config().daemon.drive_heartbeat_consumer_ms
-    heartbeat_ms = min(max(10, round(10 * period_s / 0.001)), max(10, SLOW_HEARTBEAT_MS))
-    return min(max(shipped, 2 * heartbeat_ms), round(LOST_DETECTION_MAX_S * 1000))
+    return min(max(shipped, 2 * heartbeat_ms_at(period_s)), round(LOST_DETECTION_MAX_S * 1000))
 
 
 def loosest_lost_detections(period_s: float, heartbeat_ms: int = 10) -> dict[str, Any]:
@@ -166,10 +171,10 @@ def daemon_config(tmp_path: Path, edits: dict[str, Any] | None = None) -> Path:
         "daemon.state_timeout_s": max(0.5, 500 * period),
         "daemon.boot_timeout_s": max(5.0, 5.0 * scale),
         "daemon.sdo_timeout_s": max(0.5, 0.5 * scale),
-        "daemon.drive_heartbeat_ms": max(10, round(10 * scale)),
-        "daemon.sensor_heartbeat_ms": max(10, round(10 * scale)),
+        "daemon.drive_heartbeat_ms": heartbeat_ms_at(period),
+        "daemon.sensor_heartbeat_ms": heartbeat_ms_at(period),
         "daemon.drive_heartbeat_consumer_ms": max(50, round(50 * scale)),
-        "bus.heartbeat_period_ms": max(10, round(10 * scale)),
+        "bus.heartbeat_period_ms": heartbeat_ms_at(period),
         "simulator.master_heartbeat_timeout_ms": max(100, round(100 * scale)),
     }
     if period > FAST_PERIOD_MAX_S:
