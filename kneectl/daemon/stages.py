@@ -900,11 +900,14 @@ def note_torque_off(  # pragma: no cover - jitted
     m: Record, c: Record, t_s: float, events: Ring
 ) -> None:
     """The end of an enable's torque, once: no state asks for torque any more and the drive's
-    last statusword says torque-free (not QUICK STOP ACTIVE: it brakes with torque). Until
-    this event the torque marker stays (kneectl/daemon/persist.py): a FAULT braking the leg,
-    or a shutdown that gave up on a drive still enabled, has not taken the torque off."""
+    statusword of this SYNC says torque-free (not QUICK STOP ACTIVE: it brakes with torque).
+    Until this event the torque marker stays (kneectl/daemon/persist.py): a FAULT braking the
+    leg, or a shutdown that gave up on a drive still enabled, has not taken the torque off.
+    A statusword held from an earlier TPDO1 is no evidence: a cycle without this SYNC's TPDO1
+    leaves the marker (m.drive_state is decoded from the last one received, however old)."""
     if (
         c.torque_asked
+        and (m.got & GOT_TPDO1) != 0
         and (TORQUE_ASKED_MASK >> c.state) & 1 == 0
         and (TORQUE_FREE >> m.drive_state) & 1 != 0
     ):

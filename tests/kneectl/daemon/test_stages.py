@@ -665,9 +665,12 @@ def test_sigterm_in_a_gait_runs_the_stop_then_quick_stops_then_takes_the_torque_
     assert rig.c["state"] == State.STOPPED
 
 
-def _torque_off_events(rig: Rig, state: State, drive_state: int) -> list[tuple[int, int]]:
+def _torque_off_events(
+    rig: Rig, state: State, drive_state: int, got: int = GOT_ALL
+) -> list[tuple[int, int]]:
     rig.c["state"] = state
     rig.m["drive_state"] = drive_state
+    rig.m["got"] = got
     stages.note_torque_off(rig.m, rig.c, 1.0, rig.events)
     return [(int(e["a"]), int(e["b"])) for e in rig.event_rows(Event.TORQUE_OFF)]
 
@@ -696,6 +699,19 @@ def test_the_torque_of_an_enable_is_off_only_once_the_drive_says_torque_free(rig
     rig.c["state"] = State.DISABLING
     assert _walk(rig, State.DISABLING, SO)[1] == State.READY
     assert _torque_off_events(rig, State.READY, SO) == [(1, SOD), (2, SO)]
+
+
+def test_a_statusword_held_from_an_earlier_tpdo1_does_not_end_the_torque(rig: Rig) -> None:
+    """m.drive_state is the last TPDO1's, however old: in FAULT with the drive's PDOs missing,
+    a torque-free statusword from before the fault must not clear the torque marker while the
+    drive, unheard, may still brake (or push) with torque."""
+    rig.c["state"] = State.READY
+    assert _command(rig, Command.ENABLE) == RESULT_ACCEPTED
+    for got in (0, GOT_SENSOR, GOT_TPDO2 | GOT_SENSOR):  # this SYNC's TPDO1 missing
+        assert _torque_off_events(rig, State.FAULT, SOD, got=got) == []
+        assert rig.c["torque_asked"]
+    assert _torque_off_events(rig, State.FAULT, SOD, got=GOT_TPDO1) == [(1, SOD)]
+    assert not rig.c["torque_asked"]
 
 
 def test_reset_makes_the_rising_edge_then_walks_to_switched_on(rig: Rig) -> None:
