@@ -796,9 +796,15 @@ def parse_document(text: str, cls: type[T], source: str = "<string>") -> T:
         raise ConfigError(exc.key_path, exc.problem, exc.source or source) from None
 
 
+# libyaml's parser with the safe constructor where PyYAML was built with it (its wheels
+# are): the same documents and errors, 1 ms instead of 9 for etc/kneectl.yaml, which the
+# daemon's start-up waits for (docs/deployment.md)
+SAFE_LOADER: type[yaml.SafeLoader] = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def _yaml(text: str, source: str) -> Any:
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=SAFE_LOADER)  # a safe loader: no Python objects
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown place"

@@ -50,9 +50,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from kneectl.bus.spec import open_bus, parse_bus  # noqa: E402
 from kneectl.config import BENCH_PROFILE, default_config_path, edited_yaml, profile_changes  # noqa: E402
 
 READY_TIMEOUT_S = 120.0
+SIM_BOOT_TIMEOUT_S = 120.0
 
 
 @dataclass
@@ -163,7 +165,11 @@ def one_run(
         t0 = time.monotonic()
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=cwd, env=env)
         try:
-            ready_s = wait_ready(sock, proc, t0)
+            try:
+                ready_s = wait_ready(sock, proc, t0)
+            except RuntimeError as e:
+                tail = log.read_text(errors="replace").splitlines()[-15:]
+                raise RuntimeError(f"{e}; the end of {log}:\n" + "\n".join(tail)) from None
             time.sleep(1.0)
             status = proc_status_kb(proc.pid)
             maps = mappings_kb(proc.pid)
@@ -193,6 +199,10 @@ def one_run(
 
 @contextlib.contextmanager
 def firmware_sim(python: str, cwd: Path, config: Path, bus: str, log: Path) -> Iterator[None]:
+    """firmware_sim on ``bus``, yielded once both nodes' boot-up messages were heard (its
+    cycle loads from its numba cache first: seconds on a cold page cache, and a daemon's NMT
+    reset sent before it listens would go unanswered)."""
+    watcher = open_bus(parse_bus(bus))
     with log.open("wb") as out:
         proc = subprocess.Popen(
             [python, "-m", "firmware_sim", "--bus", bus, "--config", str(config)],
@@ -201,9 +211,17 @@ def firmware_sim(python: str, cwd: Path, config: Path, bus: str, log: Path) -> I
             cwd=cwd,
         )
         try:
-            time.sleep(3.0)  # its own start-up (its numba cache is warm after the first run)
-            if proc.poll() is not None:
-                raise RuntimeError(f"firmware_sim exited with {proc.returncode}: see {log}")
+            waiting = {0x701, 0x702}
+            end = time.monotonic() + SIM_BOOT_TIMEOUT_S
+            while waiting and time.monotonic() < end and proc.poll() is None:
+                msg = watcher.recv(0.1)
+                if msg is not None and msg.arbitration_id in waiting and bytes(msg.data) == b"\0":
+                    waiting.discard(msg.arbitration_id)
+            watcher.shutdown()
+            if waiting:
+                raise RuntimeError(
+                    f"firmware_sim did not boot (exit status {proc.poll()}): see {log}"
+                )
             yield
         finally:
             proc.terminate()

@@ -189,10 +189,6 @@ class Daemon:
             self.loop = ControlLoop(cfg, sock)
             compile_s = self.loop.compile()
             self.log.info("control cycle compiled", seconds=round(compile_s, 3))
-            # LLVM has linked the cycle and has nothing more to do: its ~70 MB of code need
-            # not stay locked in this process; dropped before the cycle runs, so that the
-            # work takes no CPU from it (docs/deployment.md, "Footprint")
-            native.release_library("libllvmlite.so")
             # the start-up's objects (numba's registries above all; `kneectl run` turned the
             # collector off for the start-up) frozen unscanned and the collector back on:
             # a collection here took 61 ms and found 1345 unreachable objects of 171 000
@@ -228,6 +224,12 @@ class Daemon:
         gc.collect()
         gc.freeze()  # start-up's objects never need scanning again
         self.notifier.ready()
+        # LLVM has linked the cycle and has nothing more to do: its ~150 MB of code need not
+        # stay locked in this process (docs/deployment.md, "Footprint"). After READY: reading
+        # smaps and unlocking take ~12 ms, which the start-up need not wait for; the cycle is
+        # running, torque-free (READY), its own pages locked and on the other side of the
+        # GIL, and munlock/madvise of pages it never touches do not touch its pages
+        native.release_library("libllvmlite.so")
 
     def _open_state_dir(self) -> dict[str, Any] | None:
         """The state directory opened; the fault the last run left, if any (a torque marker
@@ -294,7 +296,7 @@ class Daemon:
             self._pump_events()
             if self.loop.state() in (State.READY, State.FAULT):
                 break
-            time.sleep(0.01)
+            time.sleep(0.001)  # start-up only: each ms here is one of the start-up's
         self._pump_events()
         state_name = STATE_NAMES[self.loop.state()]
         if state_name == "READY":
