@@ -35,6 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from kneectl.daemon.layout import State  # noqa: E402
 from kneectl.trials import read_run_of  # noqa: E402
 from tests.busutil import running_firmware_sim, unique_bus_spec  # noqa: E402
 from tests.integration.daemon_util import loosest_lost_detections, running_daemon  # noqa: E402
@@ -65,9 +66,18 @@ def pin(pid: int, cpu: int) -> None:
         os.sched_setaffinity(int(tid), {cpu})
 
 
-def torque_lag_periods(rows: np.ndarray) -> int:
-    """Judged on the cycles whose TPDOs all arrived: a missing one leaves the last reported
-    torque in the row, which is no lag of the drive's."""
+MIN_FRESH_CYCLES = 20  # fewer cycles with all their PDOs than this: no lag figure
+
+
+def torque_lag_periods(rows: np.ndarray) -> int | None:
+    """Judged on the RUNNING cycles whose TPDOs all arrived: a missing one leaves the last
+    reported torque in the row, which is no lag of the drive's, and after a fault both
+    torques are 0 at every shift. None when fewer than MIN_FRESH_CYCLES such cycles are left
+    (a simulator that answered no window in time has no lag to measure: every shift would
+    fit equally, and the smallest would be reported)."""
+    rows = rows[rows["state"] == State.RUNNING]
+    if np.count_nonzero(rows["missing"] == 0) < MIN_FRESH_CYCLES:
+        return None
     first = int(rows["cycle"][0])
     asked = np.full(int(rows["cycle"][-1]) - first + 1, np.nan)
     asked[rows["cycle"].astype(int) - first] = rows["u_nm"]
@@ -115,6 +125,9 @@ def one_run(busy: float, seconds: float) -> dict[str, Any]:
     starved = data[(data["t_s"] >= start_s + 0.1) & (data["t_s"] < end_s)]
     return {
         "missing": float(np.mean(starved["missing"] > 0)),
+        "fresh_running": int(
+            np.count_nonzero((starved["missing"] == 0) & (starved["state"] == State.RUNNING))
+        ),
         "lag_periods": torque_lag_periods(starved),
         "max_abs_z1_deg": float(np.abs(starved["z1_deg"]).max()),
         "fault": after["fault"]["reason"] if after["fault"] else None,
@@ -131,16 +144,26 @@ def main() -> int:
         parser.error("--busy: a fraction between 0 and 1")
     runs = [one_run(args.busy, args.seconds) for _ in range(args.runs)]
     print(f"## firmware_sim starved: busy {args.busy:g} of each ms for {args.seconds:g} s\n")
-    print("| run | cycles with a PDO missing | torque lag, periods | max abs z1 ° | fault |")
-    print("|---|---|---|---|---|")
+    print(
+        "| run | cycles with a PDO missing | RUNNING cycles with all PDOs | torque lag, periods "
+        "| max abs z1 ° | fault |"
+    )
+    print("|---|---|---|---|---|---|")
     for i, r in enumerate(runs, 1):
+        lag = "–" if r["lag_periods"] is None else r["lag_periods"]
         print(
-            f"| {i} | {r['missing']:.0%} | {r['lag_periods']} | {r['max_abs_z1_deg']:.2f} | "
-            f"{r['fault'] or 'none'} |"
+            f"| {i} | {r['missing']:.0%} | {r['fresh_running']} | {lag} | "
+            f"{r['max_abs_z1_deg']:.2f} | {r['fault'] or 'none'} |"
         )
-    lags = [r["lag_periods"] for r in runs]
-    median = statistics.median(lags)
-    print(f"\nmedian torque lag {median:g} periods (range {min(lags)}–{max(lags)})")
+    lags = [r["lag_periods"] for r in runs if r["lag_periods"] is not None]
+    if lags:
+        median = statistics.median(lags)
+        print(
+            f"\nmedian torque lag {median:g} periods (range {min(lags)}–{max(lags)}, "
+            f"{len(lags)} of {len(runs)} runs with a figure)"
+        )
+    else:
+        print(f"\nno run had {MIN_FRESH_CYCLES} RUNNING cycles with all their PDOs: no lag figure")
     return 0
 
 
