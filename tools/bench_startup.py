@@ -217,13 +217,14 @@ def firmware_sim(python: str, cwd: Path, config: Path, bus: str, log: Path) -> I
                 msg = watcher.recv(0.1)
                 if msg is not None and msg.arbitration_id in waiting and bytes(msg.data) == b"\0":
                     waiting.discard(msg.arbitration_id)
-            watcher.shutdown()
+            watcher.shutdown()  # not one more receiver of the runs' traffic
             if waiting:
                 raise RuntimeError(
                     f"firmware_sim did not boot (exit status {proc.poll()}): see {log}"
                 )
             yield
         finally:
+            watcher.shutdown()  # again where the wait ended early: python-can allows it
             proc.terminate()
             try:
                 proc.wait(10)
