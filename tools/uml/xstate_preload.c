@@ -39,7 +39,8 @@
  * (sizeof(struct _xstate): x87, SSE, the XSAVE header, the AVX upper halves) and writes
  * zeros after them, as a UML that kept no AVX-512 state would: the opmask registers and the
  * zmm state beyond AVX are lost at every system call, page fault and timer tick. The
- * register-state check of tools/vcan_uml.py must fail on it. Built by tools/vcan_uml.py:
+ * register-state check of tools/vcan_uml.py must fail on it, on a CPU whose area fits UML's
+ * buffer too (set_truncated). Built by tools/vcan_uml.py:
  * gcc -O2 -shared -fPIC -o xstate_preload.so xstate_preload.c -ldl.
  */
 #define _GNU_SOURCE
@@ -165,6 +166,18 @@ static long set_short(pid_t pid, const struct iovec *iov) {
     return regset(PTRACE_SETREGSET, pid, s->state, full_bytes, NULL);
 }
 
+/* Truncate mode where the host's area fits UML's buffer (a CPU without AMX: UML passes the
+ * full area and the short path above never runs): the same loss, on the full write. */
+static long set_truncated(pid_t pid, const struct iovec *iov) {
+    static unsigned char *copy;
+    if (copy == NULL)
+        copy = area(PROBE_BYTES);
+    size_t n = iov->iov_len < PROBE_BYTES ? iov->iov_len : PROBE_BYTES;
+    memcpy(copy, iov->iov_base, LEGACY_AVX_BYTES);
+    memset(copy + LEGACY_AVX_BYTES, 0, n - LEGACY_AVX_BYTES);
+    return regset(PTRACE_SETREGSET, pid, copy, n, NULL);
+}
+
 long ptrace(enum __ptrace_request req, ...) {
     static ptrace_fn real;
     va_list ap;
@@ -181,6 +194,8 @@ long ptrace(enum __ptrace_request req, ...) {
             return -1;
         if (iov->iov_len < full_bytes)
             return req == PTRACE_GETREGSET ? get_short(pid, iov) : set_short(pid, iov);
+        if (req == PTRACE_SETREGSET && truncate_mode && iov->iov_len > LEGACY_AVX_BYTES)
+            return set_truncated(pid, iov);
     }
     if (real == NULL) {
         real = (ptrace_fn)dlsym(RTLD_NEXT, "ptrace");
