@@ -69,6 +69,11 @@ def pin(pid: int, cpu: int) -> None:
 MIN_FRESH_CYCLES = 20  # fewer cycles with all their PDOs than this: no lag figure
 
 
+def fresh_running(rows: np.ndarray) -> int:
+    """RUNNING cycles with all their PDOs: what a torque lag can be judged on."""
+    return int(np.count_nonzero((rows["missing"] == 0) & (rows["state"] == State.RUNNING)))
+
+
 def torque_lag_periods(rows: np.ndarray) -> int | None:
     """Judged on the RUNNING cycles whose TPDOs all arrived: a missing one leaves the last
     reported torque in the row, which is no lag of the drive's, and after a fault both
@@ -76,7 +81,7 @@ def torque_lag_periods(rows: np.ndarray) -> int | None:
     (a simulator that answered no window in time has no lag to measure: every shift would
     fit equally, and the smallest would be reported)."""
     rows = rows[rows["state"] == State.RUNNING]
-    if np.count_nonzero(rows["missing"] == 0) < MIN_FRESH_CYCLES:
+    if fresh_running(rows) < MIN_FRESH_CYCLES:
         return None
     first = int(rows["cycle"][0])
     asked = np.full(int(rows["cycle"][-1]) - first + 1, np.nan)
@@ -125,9 +130,7 @@ def one_run(busy: float, seconds: float) -> dict[str, Any]:
     starved = data[(data["t_s"] >= start_s + 0.1) & (data["t_s"] < end_s)]
     return {
         "missing": float(np.mean(starved["missing"] > 0)),
-        "fresh_running": int(
-            np.count_nonzero((starved["missing"] == 0) & (starved["state"] == State.RUNNING))
-        ),
+        "fresh_running": fresh_running(starved),
         "lag_periods": torque_lag_periods(starved),
         "max_abs_z1_deg": float(np.abs(starved["z1_deg"]).max()),
         "fault": after["fault"]["reason"] if after["fault"] else None,

@@ -140,6 +140,12 @@ static struct shadow *lookup(const void *key, int create) {
     return NULL;
 }
 
+/* Truncate mode's loss: zeros after the first 832 bytes, as a UML without AVX-512 state. */
+static void drop_beyond_avx(unsigned char *state, size_t bytes) {
+    if (bytes > LEGACY_AVX_BYTES)
+        memset(state + LEGACY_AVX_BYTES, 0, bytes - LEGACY_AVX_BYTES);
+}
+
 static long get_short(pid_t pid, struct iovec *iov) {
     struct shadow *s = lookup(iov->iov_base, 1);
     size_t got = 0;
@@ -161,8 +167,8 @@ static long set_short(pid_t pid, const struct iovec *iov) {
             return r;
     }
     memcpy(s->state, iov->iov_base, iov->iov_len);
-    if (truncate_mode && full_bytes > LEGACY_AVX_BYTES)
-        memset(s->state + LEGACY_AVX_BYTES, 0, full_bytes - LEGACY_AVX_BYTES);
+    if (truncate_mode)
+        drop_beyond_avx(s->state, full_bytes);
     return regset(PTRACE_SETREGSET, pid, s->state, full_bytes, NULL);
 }
 
@@ -173,8 +179,8 @@ static long set_truncated(pid_t pid, const struct iovec *iov) {
     if (copy == NULL)
         copy = area(PROBE_BYTES);
     size_t n = iov->iov_len < PROBE_BYTES ? iov->iov_len : PROBE_BYTES;
-    memcpy(copy, iov->iov_base, LEGACY_AVX_BYTES);
-    memset(copy + LEGACY_AVX_BYTES, 0, n - LEGACY_AVX_BYTES);
+    memcpy(copy, iov->iov_base, n);
+    drop_beyond_avx(copy, n);
     return regset(PTRACE_SETREGSET, pid, copy, n, NULL);
 }
 
