@@ -77,15 +77,18 @@ def test_the_leg_falls_without_any_master(tmp_path: Path, start_firmware_sim: St
 
 def test_torque_limit_and_quick_stop(firmware_sim: object, bus_spec: BusSpec,
                                      sync_period: float) -> None:
+    # Few cycles at each step: the leg moves on the simulator's clock, and a master slower
+    # than the period (3 ms a cycle in CI's UML stage at 1 ms) stretches every cycle count;
+    # 60 ms + 100 ms of cycles at 60 N·m then ran the leg into its upper stop and back.
     with Master(bus_spec, sync_period) as m:
         limit = m.drive.sdo[0x6072].raw
         m.enable()
-        cycles = m.run(m.cycles_for(0.06), rpdo1(0x0F, limit + 1000))
+        cycles = m.run(10, rpdo1(0x0F, limit + 1000))
         assert cycles[-1].i16(DRIVE_TPDO1, 6) == limit
         assert cycles[-1].u16(DRIVE_TPDO1) & (1 << 11)  # internal limit active
         m.drive.sdo[0x6072].raw = 500  # the limit takes effect at once
         assert m.run(3, rpdo1(0x0F, limit + 1000))[-1].i16(DRIVE_TPDO1, 6) == 500
-        moving = m.run(m.cycles_for(0.1), rpdo1(0x0F, 500))
+        moving = m.run(10, rpdo1(0x0F, 500))
         assert moving[-1].i32(DRIVE_TPDO2, 0) > 0
         # quick stop (0x605A = 2): brake against the motion, then SWITCH ON DISABLED
         states = []
@@ -100,7 +103,9 @@ def test_torque_limit_and_quick_stop(firmware_sim: object, bus_spec: BusSpec,
         assert states[-1] & 0x4F == 0x40
         braking = [t for s, t in zip(states, torques, strict=True) if s == 0x07]
         assert braking and min(braking) < 0  # against the (positive) motion
-        assert abs(m.cycle().i32(DRIVE_TPDO2, 0)) < 100  # rpm: stopped (then falls freely)
+        # stopped when it let go (the cycle that reports SWITCH ON DISABLED; after it the leg
+        # falls freely, by as much as the next cycle is late)
+        assert abs(c.i32(DRIVE_TPDO2, 0)) < 100  # rpm
 
 
 def test_sensor_offset_resolution_quantisation(tmp_path: Path, start_firmware_sim: StartSim,
@@ -138,13 +143,22 @@ def test_velocity_actual_is_the_derivative_of_position(firmware_sim: object,
     with Master(bus_spec, sync_period) as m:
         m.enable()
         n = m.cycles_for(0.1)
-        cycles = m.run(3 * n, rpdo1(0x0F, 1500))
-        a, b = cycles[n], cycles[2 * n]
-        dt = b.sync_time_s - a.sync_time_s
-        counts_per_s = (b.i32(DRIVE_TPDO1, 2) - a.i32(DRIVE_TPDO1, 2)) / dt
-        rpm_from_position = counts_per_s / cfg.drive.encoder_counts_per_turn * 60.0
-        rpm = np.mean([c.i32(DRIVE_TPDO2, 0) for c in cycles[n : 2 * n + 1]])
-        assert rpm == pytest.approx(rpm_from_position, rel=0.05)
+        window = m.run(3 * n, rpdo1(0x0F, 1500))[n : 2 * n + 1]
+        # The simulator samples on its own clock; the master knows only when it sent each
+        # SYNC. A sample answered late was taken late, and as an end of the window it skews
+        # a slope over the master's clock (6 % in 100 ms under UML, CI of 2026-12-22; 0.58-
+        # 1.18 in 30 windows there). So each end is the promptest answer of its ten, and the
+        # velocity is integrated between them (it need not be linear in time).
+        sync_s = np.array([c.sync_time_s for c in window])
+        latency_s = np.array([c.frames[DRIVE_TPDO1].time_s for c in window]) - sync_s
+        a = int(np.argmin(latency_s[:10]))
+        b = len(window) - 10 + int(np.argmin(latency_s[-10:]))
+        turns = (window[b].i32(DRIVE_TPDO1, 2) - window[a].i32(DRIVE_TPDO1, 2)) \
+            / cfg.drive.encoder_counts_per_turn
+        rpm = np.array([c.i32(DRIVE_TPDO2, 0) for c in window[a : b + 1]], dtype=float)
+        turns_from_velocity = np.trapezoid(rpm, sync_s[a : b + 1]) / 60.0
+        # within 1 % in all 30 windows measured under UML; 3 % leaves room
+        assert turns_from_velocity == pytest.approx(turns, rel=0.03)
 
 
 @pytest.mark.parametrize("subject", ["A", "C"])
