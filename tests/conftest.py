@@ -14,6 +14,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import ExitStack
 
 import pytest
+from hypothesis import settings
 
 from firmware_sim.bus import BusSpec
 from tests.busutil import (
@@ -23,6 +24,13 @@ from tests.busutil import (
     sync_period_s,
     unique_bus_spec,
 )
+
+# No per-example deadline (Hypothesis's default is 200 ms): a property test is not a timing
+# test, and the first example of a jitted function pays the numba cache's load, which in
+# UML is slow. test_encoder_counts_round_trip_within_one_count failed once there (2026-12-23,
+# not seen in 6 runs after); the deadline is the only timing it has.
+settings.register_profile("kneectl", deadline=None)
+settings.load_profile("kneectl")
 
 
 def pytest_configure(config: pytest.Config) -> None:

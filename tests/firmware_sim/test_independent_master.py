@@ -81,6 +81,12 @@ def _remap(m: Master) -> None:
 # periods late at load 6 here, and the drive then rightly took the torque off for part of
 # the cycles (seen as a fitted θ̈ 30-45 % low, the reported torque alternating 0 / 795 ‰).
 SYNC_LOST_PERIODS = 1000
+# canopen's own SYNC and periodic RPDO for the 402 walk at 10 ms, not the bus tests' period:
+# its notifier decodes every TPDO in Python, and in CI's UML stage at 1 ms it fell behind the
+# four TPDOs of each SYNC (op_mode's 0.2 s wait for TPDO3 timed out, or an SDO answer was lost:
+# 3 of 3 runs on 2026-12-23). The walk's subject is the state machine, not the rate; the
+# lockstep cycles below run at the tests' period (and the walk too where that is longer).
+WALK_SYNC_PERIOD_S = 0.01
 EARLY_SAMPLES_MIN = 20  # cycles in the analytic start's 50 ms, for its fit
 
 
@@ -116,9 +122,10 @@ def test_remap_walk_402_and_cst_motion_matches_model(
             drive.setup_402_state_machine(read_pdos=False)
             drive.sdo[0x605A].raw = 6  # quick stop, then stay in QUICK STOP ACTIVE
             m.network.nmt.state = "OPERATIONAL"  # both nodes
-            m.network.sync.start(sync_period)
+            walk_period_s = max(WALK_SYNC_PERIOD_S, sync_period)
+            m.network.sync.start(walk_period_s)
             drive.rpdo[1]["Target torque"].raw = 0
-            drive.rpdo[1].start(sync_period)
+            drive.rpdo[1].start(walk_period_s)
             try:
                 drive.check_statusword(timeout=2.0)  # the first TPDO1
                 assert drive.state == "SWITCH ON DISABLED"
