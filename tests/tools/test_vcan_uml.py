@@ -95,6 +95,20 @@ def test_a_command_past_the_timeout_is_killed_and_nothing_is_left() -> None:
     assert left.stdout == "", "UML processes survived the tool"
 
 
+def _host_has_avx512() -> bool:
+    return " avx512f" in Path("/proc/cpuinfo").read_text()
+
+
+# The library's test mode keeps x87/SSE/AVX and drops what lies beyond: on a CPU without
+# AVX-512 (this session's AMD EPYC of 2026-12-23: family 25, AVX2 only) nothing lies beyond,
+# the broken library is as good as the fixed one, and regprobe says it has nothing to check.
+needs_avx512 = pytest.mark.skipif(
+    not _host_has_avx512(),
+    reason="no AVX-512 on this CPU: the truncating test library loses no register state here",
+)
+
+
+@needs_avx512
 def test_the_register_check_fails_when_the_library_loses_the_avx512_state() -> None:
     """The check can fail: the library's test mode keeps only x87/SSE/AVX (832 bytes)."""
     res = run(["--xstate", "truncate", "--", "true"])
@@ -111,6 +125,7 @@ def _tool_module() -> ModuleType:
     return importlib.import_module("vcan_uml")
 
 
+@needs_avx512
 def test_the_numpy_check_alone_fails_too(tmp_path: Path) -> None:
     """Without the register probe in front of it, the numpy computation catches the broken
     library by itself: Python in the guest hangs (seen here) or computes another digest."""
