@@ -1,9 +1,10 @@
 """Start-up of the bus, before the cycle runs: NMT, identity, PDO mappings, heartbeats, mode.
 
 Uses the ``canopen`` package's SDO client and NMT master on a python-can bus (not the hot
-path). Every object written is read back and compared; a device that is not what the
-config says it is, or that does not take a setting, stops the start-up with a
-:class:`BringupError` that says which node, which object and what was found.
+path). Every object's final value is read back and compared (not the steps of a PDO
+remapping that the next writes overwrite: the invalidated COB-ID and the zeroed count); a
+device that is not what the config says it is, or that does not take a setting, stops the
+start-up with a :class:`BringupError` that says which node, which object and what was found.
 
 Objects: BRIEF §3; the PDO mappings come from the bus layout table (kneectl/bus/layout.py).
 """
@@ -104,8 +105,10 @@ class Bringup:
         value: int,
         *,
         optional: bool = False,
+        verify: bool = True,
     ) -> bool:
-        """Write and read back. ``optional``: a missing object is skipped (False)."""
+        """Write and read back (``verify``). ``optional``: a missing object is skipped
+        (False)."""
         try:
             node.sdo.download(index, sub, struct.pack(fmt, value))
         except SdoAbortedError as exc:
@@ -120,6 +123,8 @@ class Bringup:
                 f"{self._name(node)} (node {self._id(node)}): no SDO answer writing "
                 f"0x{index:04X}:{sub} ({exc})"
             ) from None
+        if not verify:
+            return True
         back = self.read(node, index, sub, fmt)
         if back != value:
             raise BringupError(
@@ -195,11 +200,15 @@ class Bringup:
         )
 
     def _pdo(self, node: canopen.RemoteNode, pdo: Pdo) -> None:
-        """CiA 301 remapping: invalidate, clear, map, count, validate — each read back."""
+        """CiA 301 remapping: invalidate, clear, map, count, validate. What stays is read back:
+        the transmission type, the entries, the count and the COB-ID; the two steps the last
+        writes overwrite are not (8 SDO uploads fewer in the start-up, docs/deployment.md). A
+        device that ignored either step refuses the writes after it (CiA 301 aborts a mapping
+        write to a valid PDO, or to a count that is not 0), which stops the start-up too."""
         comm, mapping, cob_id = pdo.comm_index, pdo.mapping_index, pdo.cob_id(self._id(node))
-        self.write(node, comm, 1, U32, cob_id | COB_INVALID)
+        self.write(node, comm, 1, U32, cob_id | COB_INVALID, verify=False)
         self.write(node, comm, 2, U8, pdo.transmission)
-        self.write(node, mapping, 0, U8, 0)
+        self.write(node, mapping, 0, U8, 0, verify=False)
         for sub, obj in enumerate(pdo.objects, start=1):
             self.write(node, mapping, sub, U32, obj.mapping_entry)
         self.write(node, mapping, 0, U8, len(pdo.objects))

@@ -14,7 +14,7 @@ from canopen.objectdictionary import ODVariable, import_od
 from canopen.objectdictionary import datatypes as dt
 
 from kneectl.bus import frames, layout
-from kneectl.bus.bringup import Bringup
+from kneectl.bus.bringup import Bringup, BringupError
 from kneectl.bus.layout import PDOS, Direction, Pdo
 from kneectl.bus.nmt import NmtCommand, NmtState
 from kneectl.config import Config, load_config
@@ -133,17 +133,18 @@ class FakeSdo:
     def __init__(self, values: dict[tuple[int, int], bytes]) -> None:
         self.values = dict(values)
         self.writes: list[tuple[int, int, bytes]] = []
+        self.uploads: list[tuple[int, int]] = []
 
     def download(self, index: int, sub: int, data: bytes) -> None:
         self.writes.append((index, sub, bytes(data)))
         self.values[(index, sub)] = bytes(data)
 
     def upload(self, index: int, sub: int) -> bytes:
+        self.uploads.append((index, sub))
         return self.values[(index, sub)]
 
 
-def test_bringup_writes_each_pdo_of_the_table_and_disables_the_others(cfg: Config) -> None:
-    bringup = Bringup(canopen.Network(), cfg, lambda _msg, _kv: None)
+def _fake_nodes(cfg: Config) -> tuple[FakeSdo, FakeSdo]:
     drive = FakeSdo(
         {
             (0x6061, 0): struct.pack("<b", 10),
@@ -151,6 +152,12 @@ def test_bringup_writes_each_pdo_of_the_table_and_disables_the_others(cfg: Confi
         }
     )
     sensor = FakeSdo({(0x6001, 0): struct.pack("<I", cfg.sensor.resolution_counts_per_turn)})
+    return drive, sensor
+
+
+def test_bringup_writes_each_pdo_of_the_table_and_disables_the_others(cfg: Config) -> None:
+    bringup = Bringup(canopen.Network(), cfg, lambda _msg, _kv: None)
+    drive, sensor = _fake_nodes(cfg)
     bringup.drive.sdo = drive
     bringup.sensor.sdo = sensor
     bringup.configure()
@@ -215,3 +222,29 @@ def test_bringup_stop_nodes_sends_enter_pre_operational_to_each_node(cfg: Config
         node.nmt.send_command = recorder(node_id)  # type: ignore[method-assign]
     bringup.stop_nodes()
     assert sent == [(1, 0x80), (2, 0x80)]
+
+
+def test_bringup_reads_back_each_pdo_objects_final_value_once(cfg: Config) -> None:
+    """Not the invalidated COB-ID or the zeroed count, which the remapping overwrites."""
+    bringup = Bringup(canopen.Network(), cfg, lambda _msg, _kv: None)
+    drive, sensor = _fake_nodes(cfg)
+    bringup.drive.sdo = drive
+    bringup.sensor.sdo = sensor
+    bringup.configure()
+    for sdo in (drive, sensor):
+        written = {(i, s) for i, s, _ in sdo.writes if 0x1400 <= i < 0x1C00}
+        read = [(i, s) for i, s in sdo.uploads if 0x1400 <= i < 0x1C00]
+        assert sorted(read) == sorted(written)  # each once, after its last write
+
+
+def test_bringup_refuses_a_pdo_count_the_drive_did_not_keep(cfg: Config) -> None:
+    class DropsTheCount(FakeSdo):
+        def download(self, index: int, sub: int, data: bytes) -> None:
+            super().download(index, sub, b"\x00" if (index, sub) == (0x1A00, 0) else data)
+
+    bringup = Bringup(canopen.Network(), cfg, lambda _msg, _kv: None)
+    drive, sensor = _fake_nodes(cfg)
+    bringup.drive.sdo = DropsTheCount(drive.values)
+    bringup.sensor.sdo = sensor
+    with pytest.raises(BringupError, match=r"0x1A00:0 reads back 0x0 after writing 0x3"):
+        bringup.configure()
