@@ -17,6 +17,7 @@ plain ``can.Bus`` hears every group of the port, i.e. every other test running a
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -94,6 +95,10 @@ class Frame:
     cob_id: int
     data: bytes
     time_s: float  # time.monotonic() on arrival in this process
+    # the kernel's receive stamp (python-can's msg.timestamp: SO_TIMESTAMP(NS) on socketcan
+    # and udp_multicast; wall clock, for differences only): unlike time_s, not late when this
+    # process's listener thread is
+    wire_time_s: float = math.nan
 
 
 class FrameRecorder(can.Listener):
@@ -107,7 +112,7 @@ class FrameRecorder(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_extended_id:
             return
-        frame = Frame(msg.arbitration_id, bytes(msg.data), time.monotonic())
+        frame = Frame(msg.arbitration_id, bytes(msg.data), time.monotonic(), msg.timestamp)
         with self._cond:
             self._frames.append(frame)
             self._cond.notify_all()

@@ -249,9 +249,10 @@ def test_kill_9_makes_the_drive_fault_within_its_heartbeat_consumer_time(
     assert emcy is not None, "the drive never faulted"
     assert emcy.data[:2] == (0x8130).to_bytes(2, "little")  # heartbeat error
     last_heartbeat = max(
-        f.time_s for f in frames if f.cob_id == MASTER_HEARTBEAT and f.time_s < emcy.time_s
+        (f for f in frames if f.cob_id == MASTER_HEARTBEAT and f.time_s < emcy.time_s),
+        key=lambda f: f.time_s,
     )
-    gap_ms = (emcy.time_s - last_heartbeat) * 1000.0
+    gap_ms = (emcy.wire_time_s - last_heartbeat.wire_time_s) * 1000.0
     kill_to_emcy_ms = (emcy.time_s - killed_s) * 1000.0
     print(
         f"last master heartbeat -> EMCY 0x8130: {gap_ms:.1f} ms, kill -> EMCY "
@@ -261,9 +262,9 @@ def test_kill_9_makes_the_drive_fault_within_its_heartbeat_consumer_time(
     # before the kill); beyond it, the simulator's timer granularity and this machine's
     # stalls (docs/benchmarks.md)
     assert kill_to_emcy_ms <= 2 * consumer_ms
-    # and not before the consumer time since the last heartbeat, as far as this process can
-    # tell: its listener thread may get a frame late (the last heartbeat 13 ms late in CI's
-    # emulated VM at a 2500 ms consumer time), which shortens the gap seen here, so 10 %
+    # and not before the consumer time since the last heartbeat, by the kernel's receive
+    # stamps (this process's listener thread may get a frame late: 13 ms in CI's emulated VM,
+    # 30 ms in test_reliability's twin); the 10 % margin as before
     assert 0.9 * consumer_ms <= gap_ms <= 2 * consumer_ms
     syncs_after = [f for f in frames if f.cob_id == SYNC and f.time_s > emcy.time_s + 0.05]
     assert syncs_after == []  # the daemon is really gone

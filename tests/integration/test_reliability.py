@@ -213,9 +213,10 @@ def test_sigkill_then_restart(firmware_sim: SimProcess, tmp_path: Path, point: s
         ]
         if point in ("enabled", "gait"):
             assert emcy, "the drive did not fault when the master died"
-            gap = emcy[0].time_s - heartbeats[-1].time_s
+            # the kernel's receive stamps: this process's listener got the last heartbeat
+            # 30 ms late in a CI run (its arrival time gave 171 ms at a 200 ms consumer time)
+            gap = emcy[0].wire_time_s - heartbeats[-1].wire_time_s
             print(f"SIGKILL at {point}: last heartbeat -> EMCY 0x8130 {gap * 1000:.1f} ms")
-            # 10 %: this process's listener may get the last heartbeat late (test_daemon_lifecycle)
             assert 0.9 * consumer_s <= gap <= 2 * consumer_s, gap
         tpdo1 = [f for f in frames if f.cob_id == 0x181]
         if tpdo1:  # its last word before SYNC stopped
