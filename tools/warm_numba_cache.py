@@ -10,10 +10,18 @@ What for: under emulation (tools/vcan-vm) numba compiles 24-58x slower than here
 before READY. numba keys its cache on the CPU it compiles for; with ``NUMBA_CPU_NAME=generic``
 on both sides the code compiled here is valid, and found, in the guest (which sees this
 file system, same paths and file stamps). Prints what it compiled and how long it took.
+
+``--whole-second-mtimes`` first sets each source file of kneectl and firmware_sim to the
+whole second of its modification time. UML's hostfs shows the guest whole seconds only, so
+numba's stamp of a source file (and kneectl.numba_cache's digest of the tree) differed
+between here and the guest, and CI's UML stage compiled the daemon's and firmware_sim's
+cycles again inside UML (~270 s for the daemon's alone, 2026-12-23). With whole seconds on
+both sides the cache warmed here is the one the guest finds (tools/test-vcan does this).
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
@@ -21,9 +29,34 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+PACKAGES = ("kneectl", "firmware_sim")  # as kneectl.numba_cache digests them
 
 
-def main() -> int:
+def whole_second_mtimes(root: Path) -> int:
+    """Each package source's modification time down to its whole second; how many moved.
+    (Python's byte code records whole seconds: it stays valid.)"""
+    moved = 0
+    for package in PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            st = path.stat()
+            whole_ns = st.st_mtime_ns - st.st_mtime_ns % 1_000_000_000
+            if whole_ns != st.st_mtime_ns:
+                os.utime(path, ns=(st.st_atime_ns, whole_ns))
+                moved += 1
+    return moved
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--whole-second-mtimes",
+        action="store_true",
+        help="first set the sources' modification times to whole seconds (UML's hostfs)",
+    )
+    args = parser.parse_args(argv)
+    if args.whole_second_mtimes:  # before kneectl's first import: it digests the tree then
+        moved = whole_second_mtimes(ROOT)
+        print(f"modification times of {moved} source files set to their whole second")
     t0 = time.perf_counter()
     import numpy as np
 

@@ -180,3 +180,39 @@ def test_a_checkout_under_tmp_is_not_hidden_by_the_guest_tmpfs() -> None:
     assert "export TMPDIR=/run/tmp" in under_tmp
     if not v.ROOT.is_relative_to("/tmp"):
         assert "run mount -t tmpfs tmpfs /tmp" in v._guest_tmp(v.STATE / "run" / "1-2")
+
+
+def _warm_tool() -> ModuleType:
+    tools = str(REPO_ROOT / "tools")
+    if tools not in sys.path:
+        sys.path.append(tools)
+    return importlib.import_module("warm_numba_cache")
+
+
+def test_whole_second_mtimes_give_the_guest_the_hosts_cache_digest() -> None:
+    """hostfs shows the guest whole seconds: the digest of a tree whose stamps have a
+    fraction differs in there, and is the host's once tools/warm_numba_cache.py
+    --whole-second-mtimes rounded them (on a copy: the checkout's own cache stays)."""
+    from kneectl.numba_cache import source_digest
+
+    tree = REPO_ROOT / ".vcan-uml" / f"digest-test-{os.getpid()}"  # the guest's /tmp is not /tmp
+    try:
+        for package in ("kneectl", "firmware_sim"):
+            (tree / package).mkdir(parents=True)
+            path = tree / package / "a.py"
+            path.write_text("x = 1\n")
+            os.utime(path, ns=(0, 1_700_000_000_123_456_789))
+        guest = [
+            "--", str(REPO_ROOT / ".venv" / "bin" / "python"), "-c",
+            "import sys; from pathlib import Path; from kneectl.numba_cache import "
+            f"source_digest; print(source_digest(Path({str(tree)!r})))",
+        ]
+        before = run(guest)
+        assert before.returncode == 0, before.stderr
+        assert before.stdout.strip() != source_digest(tree)
+        assert _warm_tool().whole_second_mtimes(tree) == 2
+        after = run(guest)
+        assert after.returncode == 0, after.stderr
+        assert after.stdout.strip() == source_digest(tree)
+    finally:
+        subprocess.run(["rm", "-rf", str(tree)], check=False)
