@@ -118,11 +118,11 @@ def test_the_register_check_fails_when_the_library_loses_the_avx512_state() -> N
     assert "zmm0-31 changed in 32 and 32" in line
 
 
-def _tool_module() -> ModuleType:
+def _tool_module(name: str = "vcan_uml") -> ModuleType:
     tools = str(REPO_ROOT / "tools")
     if tools not in sys.path:
-        sys.path.append(tools)  # the tool's directory: it imports vcan_vm, its neighbour
-    return importlib.import_module("vcan_uml")
+        sys.path.append(tools)  # the tool's directory: vcan_uml imports vcan_vm, its neighbour
+    return importlib.import_module(name)
 
 
 @needs_avx512
@@ -182,13 +182,6 @@ def test_a_checkout_under_tmp_is_not_hidden_by_the_guest_tmpfs() -> None:
         assert "run mount -t tmpfs tmpfs /tmp" in v._guest_tmp(v.STATE / "run" / "1-2")
 
 
-def _warm_tool() -> ModuleType:
-    tools = str(REPO_ROOT / "tools")
-    if tools not in sys.path:
-        sys.path.append(tools)
-    return importlib.import_module("warm_numba_cache")
-
-
 def test_whole_second_mtimes_give_the_guest_the_hosts_cache_digest() -> None:
     """hostfs shows the guest whole seconds: the digest of a tree whose stamps have a
     fraction differs in there, and is the host's once tools/warm_numba_cache.py
@@ -210,7 +203,7 @@ def test_whole_second_mtimes_give_the_guest_the_hosts_cache_digest() -> None:
         before = run(guest)
         assert before.returncode == 0, before.stderr
         assert before.stdout.strip() != source_digest(tree)
-        assert _warm_tool().whole_second_mtimes(tree) == 2
+        assert _tool_module("warm_numba_cache").whole_second_mtimes(tree) == 2
         after = run(guest)
         assert after.returncode == 0, after.stderr
         assert after.stdout.strip() == source_digest(tree)

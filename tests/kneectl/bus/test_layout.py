@@ -155,12 +155,17 @@ def _fake_nodes(cfg: Config) -> tuple[FakeSdo, FakeSdo]:
     return drive, sensor
 
 
-def test_bringup_writes_each_pdo_of_the_table_and_disables_the_others(cfg: Config) -> None:
+def _bringup(cfg: Config, drive: FakeSdo, sensor: FakeSdo) -> Bringup:
+    """A bring-up whose nodes' SDO clients are these fakes (no bus)."""
     bringup = Bringup(canopen.Network(), cfg, lambda _msg, _kv: None)
-    drive, sensor = _fake_nodes(cfg)
     bringup.drive.sdo = drive
     bringup.sensor.sdo = sensor
-    bringup.configure()
+    return bringup
+
+
+def test_bringup_writes_each_pdo_of_the_table_and_disables_the_others(cfg: Config) -> None:
+    drive, sensor = _fake_nodes(cfg)
+    _bringup(cfg, drive, sensor).configure()
 
     def pdo_writes(sdo: FakeSdo) -> list[tuple[int, int, int]]:
         return [
@@ -226,11 +231,8 @@ def test_bringup_stop_nodes_sends_enter_pre_operational_to_each_node(cfg: Config
 
 def test_bringup_reads_back_each_pdo_objects_final_value_once(cfg: Config) -> None:
     """Not the invalidated COB-ID or the zeroed count, which the remapping overwrites."""
-    bringup = Bringup(canopen.Network(), cfg, lambda _msg, _kv: None)
     drive, sensor = _fake_nodes(cfg)
-    bringup.drive.sdo = drive
-    bringup.sensor.sdo = sensor
-    bringup.configure()
+    _bringup(cfg, drive, sensor).configure()
     for sdo in (drive, sensor):
         written = {(i, s) for i, s, _ in sdo.writes if 0x1400 <= i < 0x1C00}
         read = [(i, s) for i, s in sdo.uploads if 0x1400 <= i < 0x1C00]
@@ -242,9 +244,7 @@ def test_bringup_refuses_a_pdo_count_the_drive_did_not_keep(cfg: Config) -> None
         def download(self, index: int, sub: int, data: bytes) -> None:
             super().download(index, sub, b"\x00" if (index, sub) == (0x1A00, 0) else data)
 
-    bringup = Bringup(canopen.Network(), cfg, lambda _msg, _kv: None)
     drive, sensor = _fake_nodes(cfg)
-    bringup.drive.sdo = DropsTheCount(drive.values)
-    bringup.sensor.sdo = sensor
+    bringup = _bringup(cfg, DropsTheCount(drive.values), sensor)
     with pytest.raises(BringupError, match=r"0x1A00:0 reads back 0x0 after writing 0x3"):
         bringup.configure()
