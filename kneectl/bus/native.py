@@ -29,7 +29,7 @@ from kneectl.bus.frames import (
     WIRE_SOCKETCAN,
     WIRE_UDP_MULTICAST,
 )
-from kneectl.bus.spec import IP_MULTICAST_ALL, IPV6_MULTICAST_ALL, BusSpec
+from kneectl.bus.spec import IP_MULTICAST_ALL, IPV6_MULTICAST_ALL, BusSpec, keep_on_loopback
 
 __all__ = ["BusSocket", "monotonic_ns", "open_bus_socket"]
 
@@ -304,6 +304,7 @@ def _open_udp_multicast(group: str, port: int) -> BusSocket:
             sock.setsockopt(
                 socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, group_bin + struct.pack("@I", 0)
             )
+            keep_on_loopback(sock, group)  # as open_bus does (kneectl/bus/spec.py)
             addr = struct.pack("=H", socket.AF_INET) + struct.pack("!H", port) + group_bin
             addr += bytes(16 - len(addr))
         else:

@@ -7,6 +7,10 @@ joins its group. Linux then delivers to that socket every datagram sent to the p
 tests on two groups would hear each other. :func:`open_bus` clears ``IP_MULTICAST_ALL`` on
 the socket: it then receives its own group only. The cycle's own socket
 (kneectl/bus/native.py) does the same.
+
+An IPv4 group is also kept on the loopback interface (:func:`keep_on_loopback`): left to
+the kernel, a group is routed by the default route, and every frame of the bus went out of
+the machine's network card.
 """
 
 from __future__ import annotations
@@ -21,11 +25,12 @@ import can
 
 from kneectl.config import BusConfig
 
-__all__ = ["INTERFACES", "BusSpec", "BusSpecError", "open_bus", "parse_bus"]
+__all__ = ["INTERFACES", "BusSpec", "BusSpecError", "keep_on_loopback", "open_bus", "parse_bus"]
 
 INTERFACES = ("socketcan", "udp_multicast", "virtual")
 IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # linux/in.h
 IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)  # linux/in6.h
+LOOPBACK_V4 = socket.inet_aton("127.0.0.1")
 SETTLE_S = 0.002  # after IP_MULTICAST_ALL is cleared, what still comes is dropped (see below)
 
 
@@ -79,10 +84,31 @@ def open_bus(spec: BusSpec, **kwargs: Any) -> can.BusABC:
             )
         if ipaddress.ip_address(spec.channel).version == 4:
             sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+            keep_on_loopback(sock, spec.channel)
         else:
             sock.setsockopt(socket.IPPROTO_IPV6, IPV6_MULTICAST_ALL, 0)
         _drop_queued(sock)
     return bus
+
+
+def keep_on_loopback(sock: socket.socket, group: str) -> None:
+    """Send on the loopback interface, and hear ``group`` (IPv4) there too.
+
+    The kernel routes a multicast group by the default route: on these machines every frame
+    of a udp_multicast bus went out of eth0, a virtio card (8.3 M packets in 3 h of tests).
+    When the hypervisor drains its transmit ring late, the frames stay charged to the
+    sending socket, its send buffer fills, and a send fails with EAGAIN: the daemon faulted
+    ``bus_send_failed`` after 137 and 307 such failures in one CI run, and 1000 sends back
+    to back from a plain socket failed the same way (once in two tries). On lo a datagram
+    is handed to its receivers inside the send, and its buffer is freed there. The
+    membership python-can made on the default interface stays, so that a plain python-can
+    tool on the group (its IP_MULTICAST_ALL left at 1) still hears the bus and is heard;
+    each frame still arrives once, on the interface it was sent on
+    (tests/kneectl/bus/test_spec.py)."""
+    sock.setsockopt(
+        socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + LOOPBACK_V4
+    )
+    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, LOOPBACK_V4)
 
 
 def _drop_queued(sock: socket.socket) -> None:
