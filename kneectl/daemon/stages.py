@@ -479,6 +479,7 @@ def take_command(  # pragma: no cover - jitted
             c.fault_limit = 0.0
             c.fault_error_code = 0
             c.overrun_streak = 0
+            c.send_errors = 0  # at the limit it stops clearing itself (loop.py): a reset does
             rx.drive_emcy = -1
             rx.sensor_emcy = -1
             rx.drive_heartbeat_ns = now_ns

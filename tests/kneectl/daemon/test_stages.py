@@ -485,6 +485,7 @@ def test_reset_clears_the_latch_and_restarts_the_watchers(rig: Rig) -> None:
     c["state"] = State.FAULT
     c["fault_code"], c["fault_value"], c["fault_error_code"] = 7, 0x2310, 0x2310
     c["overrun_streak"] = 9
+    c["send_errors"] = 137  # past the limit a count no longer clears itself (loop.py)
     rx["drive_emcy"], rx["sensor_emcy"] = 0x2310, 0x7300
     m["missing_drive"], m["missing_sensor"], m["encoder_referenced"] = 5, 6, True
     windows = [
@@ -505,7 +506,7 @@ def test_reset_clears_the_latch_and_restarts_the_watchers(rig: Rig) -> None:
     assert (rx["drive_heartbeat_ns"], rx["sensor_heartbeat_ns"]) == (77, 77)
     assert (m["missing_drive"], m["missing_sensor"], m["encoder_referenced"]) == (0, 0, False)
     assert all(m[name] == 0 for name in windows)  # the N-of-M windows start empty
-    assert c["overrun_streak"] == 0
+    assert (c["overrun_streak"], c["send_errors"]) == (0, 0)
 
 
 # --- the controlword state machine -------------------------------------------------------------
