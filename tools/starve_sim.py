@@ -2,6 +2,7 @@
 """firmware_sim starved of CPU in a gait: how late the daemon's torque reaches the leg.
 
     .venv/bin/python tools/starve_sim.py [--busy 0.9] [--seconds 0.6] [--runs 3]
+                                         [--no-wire-time]
 
 firmware_sim (subject A, SCHED_FIFO 50) and `kneectl run` on a fresh bus, enabled, a gait at
 1 km/h; the daemon pinned to one CPU and the simulator to another; then a SCHED_FIFO 60
@@ -12,6 +13,9 @@ matches the torque the daemon asked for; 2 when nothing is late: RPDO after SYNC
 at SYNC k+1, reported at SYNC k+2), max |z1|, and the daemon's fault at the end if any. The
 checks a starved simulator trips by design (PDO missing, heartbeat lost, overruns,
 tracking error) are set out of the way: what is measured is what the leg gets.
+``--no-wire-time`` runs the simulator without its CAN wire model (firmware_sim's switch):
+with it, each of the three TPDOs waits for its bit time after the one before, so the last
+needs the CPU again ~325 µs after the first, which a starved process may not get in time.
 
 Why: in a soak the simulator fell behind the bus and answered every SYNC 27-39 periods late
 for half a second (docs/firmware_sim.md); this reproduces that on demand.
@@ -96,7 +100,7 @@ def torque_lag_periods(rows: np.ndarray) -> int | None:
     return int(np.argmin(errors))
 
 
-def one_run(busy: float, seconds: float) -> dict[str, Any]:
+def one_run(busy: float, seconds: float, wire_time: bool) -> dict[str, Any]:
     cpus = sorted(os.sched_getaffinity(0))
     if len(cpus) < 2:
         raise SystemExit("needs two CPUs: one for the daemon, one for the simulator")
@@ -105,7 +109,13 @@ def one_run(busy: float, seconds: float) -> dict[str, Any]:
         tmp_path = Path(tmp)
         with (
             running_firmware_sim(
-                spec, "--subject", "A", "--rt-priority", "50", log_path=tmp_path / "sim.log"
+                spec,
+                "--subject",
+                "A",
+                "--rt-priority",
+                "50",
+                *(() if wire_time else ("--no-wire-time",)),
+                log_path=tmp_path / "sim.log",
             ) as sim,
             running_daemon(spec, tmp_path, edits=OUT_OF_THE_WAY) as daemon,
         ):
@@ -142,11 +152,19 @@ def main() -> int:
     parser.add_argument("--busy", type=float, default=0.9, help="fraction of each ms")
     parser.add_argument("--seconds", type=float, default=0.6)
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument(
+        "--no-wire-time", action="store_true", help="the simulator without its CAN wire model"
+    )
     args = parser.parse_args()
     if not 0.0 < args.busy < 1.0:
         parser.error("--busy: a fraction between 0 and 1")
-    runs = [one_run(args.busy, args.seconds) for _ in range(args.runs)]
-    print(f"## firmware_sim starved: busy {args.busy:g} of each ms for {args.seconds:g} s\n")
+    wire_time = not args.no_wire_time
+    runs = [one_run(args.busy, args.seconds, wire_time) for _ in range(args.runs)]
+    wire = "wire model on" if wire_time else "no wire time (--no-wire-time)"
+    print(
+        f"## firmware_sim starved: busy {args.busy:g} of each ms for {args.seconds:g} s, "
+        f"{wire}\n"
+    )
     print(
         "| run | cycles with a PDO missing | RUNNING cycles with all PDOs | torque lag, periods "
         "| max abs z1 ° | fault |"
