@@ -17,6 +17,9 @@ numba's stamp of a source file (and kneectl.numba_cache's digest of the tree) di
 between here and the guest, and CI's UML stage compiled the daemon's and firmware_sim's
 cycles again inside UML (~270 s for the daemon's alone, 2026-12-23). With whole seconds on
 both sides the cache warmed here is the one the guest finds (tools/test-vcan does this).
+``--mtimes-only`` sets them and compiles nothing: .ci/run does that first, on the fresh
+clone, so that the native tests already fill the cache the UML stage uses (otherwise its
+warm-up compiled both cycles once more for the rounded tree: 95 s in CI, 2026-12-23).
 """
 
 from __future__ import annotations
@@ -53,10 +56,19 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="first set the sources' modification times to whole seconds (UML's hostfs)",
     )
+    parser.add_argument(
+        "--mtimes-only",
+        action="store_true",
+        help="with --whole-second-mtimes: set the times, compile nothing",
+    )
     args = parser.parse_args(argv)
+    if args.mtimes_only and not args.whole_second_mtimes:
+        parser.error("--mtimes-only goes with --whole-second-mtimes")
     if args.whole_second_mtimes:  # before kneectl's first import: it digests the tree then
         moved = whole_second_mtimes(ROOT)
         print(f"modification times of {moved} source files set to their whole second")
+        if args.mtimes_only:
+            return 0
     t0 = time.perf_counter()
     import numpy as np
 

@@ -4,18 +4,16 @@ and the numpy-only check 15 s more."""
 
 from __future__ import annotations
 
-import importlib
 import os
 import subprocess
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 
 from tests.busutil import REPO_ROOT
+from tests.tools import tool_module
 
 TOOL = REPO_ROOT / "tools" / "vcan-uml"
 EXIT_XSTATE, EXIT_USAGE, EXIT_SETUP, EXIT_BOOT, EXIT_TIMEOUT = 119, 120, 121, 122, 124
@@ -118,18 +116,11 @@ def test_the_register_check_fails_when_the_library_loses_the_avx512_state() -> N
     assert "zmm0-31 changed in 32 and 32" in line
 
 
-def _tool_module(name: str = "vcan_uml") -> ModuleType:
-    tools = str(REPO_ROOT / "tools")
-    if tools not in sys.path:
-        sys.path.append(tools)  # the tool's directory: vcan_uml imports vcan_vm, its neighbour
-    return importlib.import_module(name)
-
-
 @needs_avx512
 def test_the_numpy_check_alone_fails_too(tmp_path: Path) -> None:
     """Without the register probe in front of it, the numpy computation catches the broken
     library by itself: Python in the guest hangs (seen here) or computes another digest."""
-    v = _tool_module()
+    v = tool_module("vcan_uml")
     s = v.setup(False)
     rundir = v.STATE / "run" / f"test-{os.getpid()}"
     rundir.mkdir(parents=True)
@@ -174,7 +165,7 @@ def test_without_the_library_stock_uml_dies_at_boot_and_says_why() -> None:
 def test_a_checkout_under_tmp_is_not_hidden_by_the_guest_tmpfs() -> None:
     """A CI's clone under /tmp: the guest keeps the host's /tmp (the tree, the run
     directory) and puts its own temporary files in /run/tmp; elsewhere /tmp is the guest's."""
-    v = _tool_module()
+    v = tool_module("vcan_uml")
     under_tmp = v._guest_tmp(Path("/tmp/ci/k/.vcan-uml/run/1-2"))
     assert "run mount -t tmpfs tmpfs /tmp" not in under_tmp
     assert "export TMPDIR=/run/tmp" in under_tmp
@@ -203,7 +194,7 @@ def test_whole_second_mtimes_give_the_guest_the_hosts_cache_digest() -> None:
         before = run(guest)
         assert before.returncode == 0, before.stderr
         assert before.stdout.strip() != source_digest(tree)
-        assert _tool_module("warm_numba_cache").whole_second_mtimes(tree) == 2
+        assert tool_module("warm_numba_cache").whole_second_mtimes(tree) == 2
         after = run(guest)
         assert after.returncode == 0, after.stderr
         assert after.stdout.strip() == source_digest(tree)
