@@ -227,6 +227,10 @@ def python_path_tree(commit: str) -> Path:
             check=True, capture_output=True,
         ).stdout
         subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    # its buses opened as this tree opens them (on loopback: kneectl.bus.spec, a superset of
+    # the old module), or it would not hear the master's frames at all: the comparison is of
+    # the simulators' cycles on one transport
+    shutil.copyfile(ROOT / "kneectl" / "bus" / "spec.py", tree / "kneectl" / "bus" / "spec.py")
     return tree
 
 
