@@ -15,6 +15,7 @@ the machine's network card.
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import socket
 import time
@@ -104,10 +105,15 @@ def keep_on_loopback(sock: socket.socket, group: str) -> None:
     membership python-can made on the default interface stays, so that a plain python-can
     tool on the group (its IP_MULTICAST_ALL left at 1) still hears the bus and is heard;
     each frame still arrives once, on the interface it was sent on
-    (tests/kneectl/bus/test_spec.py)."""
-    sock.setsockopt(
-        socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + LOOPBACK_V4
-    )
+    (tests/kneectl/bus/test_spec.py). Where the default route of the group is lo already
+    (UML's guest, a machine with no network card), that membership is this one."""
+    try:
+        sock.setsockopt(
+            socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + LOOPBACK_V4
+        )
+    except OSError as e:
+        if e.errno != errno.EADDRINUSE:  # joined on lo already: the default route is lo
+            raise
     sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, LOOPBACK_V4)
 
 

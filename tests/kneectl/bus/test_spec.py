@@ -130,3 +130,26 @@ def test_the_bus_stays_on_loopback_and_a_burst_of_sends_never_fails() -> None:
         bus.shutdown()
         listener.close()
         cycle.close()
+
+
+def test_a_socket_already_on_loopback_keeps_its_one_membership() -> None:
+    """Where the group's default route is lo (UML's guest), python-can's membership is on lo
+    already: keep_on_loopback takes it as its own, and a frame arrives once."""
+    spec = unique_bus_spec()
+    if spec.interface != "udp_multicast":
+        pytest.skip(f"udp_multicast only: the bus is {spec}")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        sock.setsockopt(socket.IPPROTO_IP, bus_spec.IP_MULTICAST_ALL, 0)
+        sock.bind(("", PORT))
+        on_lo = socket.inet_aton(spec.channel) + socket.inet_aton("127.0.0.1")
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, on_lo)  # as in UML
+        bus_spec.keep_on_loopback(sock, spec.channel)
+        bus_spec.keep_on_loopback(sock, spec.channel)  # and again: still no error
+        sock.sendto(b"x", (spec.channel, PORT))
+        time.sleep(0.05)
+        assert _count_received(sock) == 1
+    finally:
+        sock.close()
