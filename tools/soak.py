@@ -43,7 +43,12 @@ sys.path.insert(0, str(ROOT / "tools"))
 from bench_loop import run_bare  # noqa: E402
 
 from kneectl.bus.spec import BusSpec  # noqa: E402
-from kneectl.config import BENCH_PROFILE, edited_yaml, most_lost_cycles  # noqa: E402
+from kneectl.config import (  # noqa: E402
+    BENCH_PROFILE,
+    edited_yaml,
+    load_config,
+    most_lost_cycles,
+)
 from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
 from kneectl.daemon.layout import State  # noqa: E402
@@ -115,6 +120,32 @@ def excursions(
             }
         )
     return found
+
+
+DRIVE_PDOS, SENSOR_PDOS = 0b011, 0b100  # the telemetry's ``missing`` bits (daemon/layout.py)
+
+
+def longest_run(flags: np.ndarray) -> int:
+    """The longest run of consecutive True."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], flags.astype(np.int8), [0]))))
+    runs = edges[1::2] - edges[0::2]
+    return int(runs.max()) if len(runs) else 0
+
+
+def missing_margins(missing: np.ndarray, window: int) -> dict[str, dict[str, int]]:
+    """Per node, the longest run of rows with a PDO missing and the most rows with one in any
+    ``window`` rows in a row: what the daemon's two rules for a missing PDO (N in a row, N of
+    M) saw at their worst, to hold against the profile's limits. Over the trial rows (every
+    cycle with the torque on, in order)."""
+    out = {}
+    for node, bits in (("drive", DRIVE_PDOS), ("sensor", SENSOR_PDOS)):
+        flags = (missing.astype(np.int64) & bits) != 0
+        if len(flags) >= window:
+            most = int(np.convolve(flags, np.ones(window, np.int64), "valid").max())
+        else:
+            most = int(np.count_nonzero(flags))
+        out[node] = {"longest_run": longest_run(flags), "most_in_window": most}
+    return out
 
 
 def main() -> int:
@@ -223,6 +254,8 @@ def main() -> int:
         z1_running = np.abs(z1_deg[running])
         per_cycle = tracking_per_cycle(samples)
         over_1_deg = excursions(t_s, running, np.abs(z1_deg), missing, sync_late_us)
+        limits = load_config(config).limits
+        margins = missing_margins(missing, limits.window_cycles)
         # the same measure as the bare loop's: SYNCs more than a period late
         daemon_late = int(np.sum(np.diff(sync_s) > 2 * 0.001))
         bare = run_bare(
@@ -263,6 +296,12 @@ def main() -> int:
             ),
             "running_abs_z1_max_deg": float(z1_running.max()) if len(z1_running) else None,
             "excursions_over_1_deg": over_1_deg,
+            "pdo_missing": margins,
+            "pdo_missing_limits": {
+                "in_a_row": limits.pdo_missing_cycles,
+                "in_window_max": limits.pdo_missing_in_window_max,
+                "window_cycles": limits.window_cycles,
+            },
             "bare_loop": bare,
             "pass": ok,
             "run_dir": str(tmpdir),
@@ -297,6 +336,16 @@ def main() -> int:
             f"p99 {result['running_abs_z1_p99_deg']:.3f}°, "
             f"max {result['running_abs_z1_max_deg']:.3f}°"
         )
+    print(
+        "- PDOs missing at their worst: "
+        + "; ".join(
+            f"{node} {m['longest_run']} in a row, {m['most_in_window']} in "
+            f"{limits.window_cycles} cycles"
+            for node, m in margins.items()
+        )
+        + f" (the profile faults at {limits.pdo_missing_cycles} in a row, more than "
+        f"{limits.pdo_missing_in_window_max} in {limits.window_cycles})"
+    )
     if over_1_deg:
         stalled = [
             e

@@ -43,3 +43,9 @@ def test_two_minute_soak(tmp_path: Path) -> None:
     assert result["gait_cycles_completed"] >= 30
     assert 0.0 < result["tracking_per_cycle_median_deg"] < 1.0
     assert not Path(result["run_dir"]).exists()
+    # the missing PDOs at their worst, held against the limits they did not reach (no fault)
+    limits = result["pdo_missing_limits"]
+    for node in ("drive", "sensor"):
+        worst = result["pdo_missing"][node]
+        assert 0 <= worst["longest_run"] < limits["in_a_row"], (node, worst)
+        assert worst["most_in_window"] <= limits["in_window_max"], (node, worst)
