@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from canopen.objectdictionary import ODVariable, import_od
 from canopen.objectdictionary import datatypes as dt
+from canopen.sdo.exceptions import SdoAbortedError
 
 from kneectl.bus import frames, layout
 from kneectl.bus.bringup import Bringup, BringupError
@@ -248,3 +249,80 @@ def test_bringup_refuses_a_pdo_count_the_drive_did_not_keep(cfg: Config) -> None
     bringup = _bringup(cfg, DropsTheCount(drive.values), sensor)
     with pytest.raises(BringupError, match=r"0x1A00:0 reads back 0x0 after writing 0x3"):
         bringup.configure()
+
+
+ABORT_UNSUPPORTED_ACCESS = 0x06010000
+
+
+def _is_mapping(index: int) -> bool:
+    return 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00
+
+
+class Cia301Sdo(FakeSdo):
+    """A node that refuses what CiA 301 (and firmware_sim/pdo.py) refuse: a mapping change
+    while its PDO's COB-ID is valid, and a mapping entry while the count is not 0. The
+    writes in ``ignored`` it answers but does not keep (a device that ignores them)."""
+
+    def __init__(
+        self, values: dict[tuple[int, int], bytes], ignored: set[tuple[int, int, int]]
+    ) -> None:
+        super().__init__(values)
+        self.ignored = ignored
+
+    def _int(self, index: int, sub: int) -> int:
+        return int.from_bytes(self.values.get((index, sub), b"\0"), "little")
+
+    def download(self, index: int, sub: int, data: bytes) -> None:
+        if _is_mapping(index):
+            if not self._int(index - 0x200, 1) & layout.COB_INVALID:
+                raise SdoAbortedError(ABORT_UNSUPPORTED_ACCESS)
+            if sub != 0 and self._int(index, 0) != 0:
+                raise SdoAbortedError(ABORT_UNSUPPORTED_ACCESS)
+        if (index, sub, int.from_bytes(data, "little")) in self.ignored:
+            self.writes.append((index, sub, bytes(data)))
+            return
+        super().download(index, sub, data)
+
+
+def _cia301_nodes(
+    cfg: Config, ignored: tuple[tuple[int, int, int], ...] = ()
+) -> tuple[Cia301Sdo, Cia301Sdo]:
+    """Both nodes as CiA 301 devices whose PDOs are valid and mapped when bring-up begins
+    (as after a power-up with a stored configuration)."""
+    drive, sensor = _fake_nodes(cfg)
+    nodes = []
+    for fake in (drive, sensor):
+        values = dict(fake.values)
+        for comm in (0x1400, 0x1800):  # RPDO1 and TPDO1, valid, one entry mapped
+            values[(comm, 1)] = struct.pack("<I", 0x7F)
+            values[(comm + 0x200, 0)] = struct.pack("<B", 1)
+            values[(comm + 0x200, 1)] = struct.pack("<I", 0x60400010)
+        nodes.append(Cia301Sdo(values, set(ignored)))
+    return nodes[0], nodes[1]
+
+
+def test_bringup_remaps_in_the_order_a_cia_301_device_requires(cfg: Config) -> None:
+    """Invalidate, zero the count, map, count, validate: nothing refused."""
+    drive, sensor = _cia301_nodes(cfg)
+    _bringup(cfg, drive, sensor).configure()
+    assert drive.values[(0x1A00, 0)] == struct.pack("<B", 3)
+    assert int.from_bytes(drive.values[(0x1400, 1)], "little") == 0x201  # valid again
+
+
+@pytest.mark.parametrize(
+    ("ignored", "refused"),
+    [
+        # the drive keeps RPDO1 valid: its mapping count may not change
+        ((0x1400, 1, 0x201 | layout.COB_INVALID), r"writing 0x1600:0 = 0x0 was refused"),
+        # the drive keeps TPDO1's count: no entry may change
+        ((0x1A00, 0, 0), r"writing 0x1A00:1 = 0x60410010 was refused"),
+    ],
+)
+def test_a_device_that_ignores_the_invalidation_or_the_count_reset_is_caught(
+    cfg: Config, ignored: tuple[int, int, int], refused: str
+) -> None:
+    """What bring-up does not read back (the invalidated COB-ID, the zeroed count), it
+    relies on the device to refuse the writes after: the refusal names the object."""
+    drive, sensor = _cia301_nodes(cfg, (ignored,))
+    with pytest.raises(BringupError, match=rf"drive \(node 1\): {refused}"):
+        _bringup(cfg, drive, sensor).configure()
