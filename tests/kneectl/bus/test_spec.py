@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import struct
 import time
@@ -75,14 +76,16 @@ def _plain_python_can_socket(group: str) -> socket.socket:
     return sock
 
 
-def _count_received(sock: socket.socket) -> int:
+def _count_received(sock: socket.socket, datagram: bytes | None = None) -> int:
+    """Datagrams waiting (those equal to ``datagram``, if given: a plain socket hears every
+    group of the host, another test run's too)."""
     n = 0
     while True:
         try:
-            sock.recv(65536, socket.MSG_DONTWAIT)
+            got = sock.recv(65536, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return n
-        n += 1
+        n += datagram is None or got == datagram
 
 
 FRAMES_BACK_TO_BACK = 1000  # a send buffer's worth several times over (212 992 B, ~0.8 kB each)
@@ -106,7 +109,8 @@ def test_the_bus_stays_on_loopback_and_a_burst_of_sends_never_fails() -> None:
         for sock in (cycle.sock, bus_sock):
             chosen = sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4)
             assert socket.inet_ntoa(chosen) == "127.0.0.1"
-        frame = pack_message(can.Message(arbitration_id=0x080, data=b""))
+        mark = os.urandom(8)  # this test's frames, told apart from any other group's
+        frame = pack_message(can.Message(arbitration_id=0x080, data=mark, is_extended_id=False))
         before = _tx_packets_off_loopback()
         for i in range(FRAMES_BACK_TO_BACK):
             try:
@@ -116,14 +120,14 @@ def test_the_bus_stays_on_loopback_and_a_burst_of_sends_never_fails() -> None:
         off_loopback = _tx_packets_off_loopback() - before
         time.sleep(0.1)
         assert _count_received(listener.sock) == FRAMES_BACK_TO_BACK
-        assert _count_received(plain) == FRAMES_BACK_TO_BACK
+        assert _count_received(plain, frame) == FRAMES_BACK_TO_BACK
         assert off_loopback < FRAMES_BACK_TO_BACK // 10  # what else the machine sent meanwhile
         _count_received(bus_sock)  # python-can's smaller receive buffer may have dropped some
         plain.sendto(frame, (spec.channel, PORT))
         time.sleep(0.05)
         assert _count_received(listener.sock) == 1
         heard = bus.recv(0.5)
-        assert heard is not None and heard.arbitration_id == 0x080
+        assert heard is not None and bytes(heard.data) == mark
         assert bus.recv(0.05) is None
     finally:
         plain.close()
