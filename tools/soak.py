@@ -51,7 +51,7 @@ from kneectl.config import (  # noqa: E402
 )
 from kneectl.daemon.cli import daemon_argv  # noqa: E402
 from kneectl.daemon.client import connect_when_up  # noqa: E402
-from kneectl.daemon.layout import State  # noqa: E402
+from kneectl.daemon.layout import GOT_DRIVE, GOT_SENSOR, State  # noqa: E402
 from kneectl.trials import list_trials, read_trial  # noqa: E402
 
 RSS_LIMIT_MB = 1.0
@@ -122,9 +122,6 @@ def excursions(
     return found
 
 
-DRIVE_PDOS, SENSOR_PDOS = 0b011, 0b100  # the telemetry's ``missing`` bits (daemon/layout.py)
-
-
 def longest_run(flags: np.ndarray) -> int:
     """The longest run of consecutive True."""
     edges = np.flatnonzero(np.diff(np.concatenate(([0], flags.astype(np.int8), [0]))))
@@ -138,7 +135,7 @@ def missing_margins(missing: np.ndarray, window: int) -> dict[str, dict[str, int
     M) saw at their worst, to hold against the profile's limits. Over the trial rows (every
     cycle with the torque on, in order)."""
     out = {}
-    for node, bits in (("drive", DRIVE_PDOS), ("sensor", SENSOR_PDOS)):
+    for node, bits in (("drive", GOT_DRIVE), ("sensor", GOT_SENSOR)):  # ``missing``'s bits
         flags = (missing.astype(np.int64) & bits) != 0
         if len(flags) >= window:
             most = int(np.convolve(flags, np.ones(window, np.int64), "valid").max())

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from kneectl.daemon.layout import GOT_SENSOR as SENSOR
+from kneectl.daemon.layout import GOT_TPDO1 as DRIVE_TPDO1
+from kneectl.daemon.layout import GOT_TPDO2 as DRIVE_TPDO2
 from tests.tools import tool_module
-
-DRIVE_TPDO1, DRIVE_TPDO2, SENSOR = 0b001, 0b010, 0b100
 
 
 def test_runs_and_windows_are_counted_per_node() -> None:
