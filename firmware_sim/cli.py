@@ -25,6 +25,7 @@ from firmware_sim.bus import BusSpecError, parse_bus_spec
 from firmware_sim.faults import FAULTS, Injection, InjectionError, parse_injection
 from firmware_sim.monitor import Monitor
 from firmware_sim.objects import SdoAbort
+from firmware_sim.stalls import format_counters
 from kneectl.config import ConfigError, load_config
 
 __all__ = ["EXIT_OK", "EXIT_RUNTIME", "EXIT_USAGE", "main"]
@@ -118,8 +119,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     from kneectl.bus.native import lock_memory, open_bus_socket
 
     monitor = Monitor(sys.stderr, cfg.simulator.monitor_period_s) if args.monitor else None
+
+    def on_stall(line: str) -> None:
+        if monitor is not None:
+            monitor.close()  # the status line ends before the report (it is redrawn after)
+        sys.stderr.write(f"{PROG}: {line}\n")
+        sys.stderr.flush()
+
     sim = Simulator(cfg, subject, seed=args.seed, monitor=monitor,
-                    wire_time=not args.no_wire_time)
+                    wire_time=not args.no_wire_time, on_stall=on_stall)
     try:
         sim.schedule(injections)
     except SdoAbort as exc:
@@ -156,6 +164,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sim.link.close()
         if monitor is not None:
             monitor.close()
+        report_ns = int(sim.arrays.cycle[0]["stall_report_ns"])
+        sys.stderr.write(f"{PROG}: {format_counters(sim.counters(), report_ns)}\n")
     return EXIT_OK
 
 

@@ -15,6 +15,9 @@ Each pass:
 4. the frames whose time on the wire has come (firmware_sim/wire.py) to the socket;
 5. ``ppoll`` on the socket and the wake-up eventfd until the next of those deadlines.
 
+Around it the stall watch (firmware_sim/stalls.py) times the pass, the wake-up against its
+deadline, and the gap between SYNCs: a simulator that did not run as firmware would says so.
+
 At a SYNC: the leg is integrated to the SYNC's time, the live objects are read from it, the
 synchronous TPDOs are packed as the master mapped them and queued, and only then do the
 RPDOs received since the previous SYNC take effect and the drive computes the torque for
@@ -43,7 +46,7 @@ from typing import Any
 import numpy as np
 from numba import types
 
-from firmware_sim import device, drive, heartbeat, pdo
+from firmware_sim import device, drive, heartbeat, pdo, stalls
 from firmware_sim.frames import (
     NMT_ENTER_PRE_OPERATIONAL,
     NMT_RESET_COMMUNICATION,
@@ -280,6 +283,7 @@ def _sync_seen(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
     c = a.cycle[0]
     c.syncs += 1
     if c.last_sync_ns >= 0:
+        stalls.sync_gap(a, now_ns - c.last_sync_ns, now_ns)
         interval = float(now_ns - c.last_sync_ns)
         if c.sync_period_ns == 0.0:
             c.sync_period_ns = interval
@@ -398,14 +402,17 @@ def _catch_up(a: SimArrays, first_ns: int) -> None:  # pragma: no cover - jitted
         if _is_sync(a, row):
             newest = count
         count += 1
+    skipped = 0
     for i in range(count):
         row = batch[i, :FRAME_WORDS]
         now = first_ns if i == 0 else _clock(a)
         if i < newest and _is_sync(a, row):
-            c.stale_syncs += 1
+            skipped += 1
             heard(a.cycle, now, int(row[fr.F_DLC]), False)
         else:
             _dispatch(a, row, now)
+    c.stale_syncs += skipped
+    stalls.stale(a, skipped, first_ns)
 
 
 @cyclic
@@ -502,7 +509,8 @@ def _transmit(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
 
 @cyclic
 def _wait(a: SimArrays, timeout_ns: int) -> None:  # pragma: no cover - jitted
-    """Until a frame comes, the Python side wakes us, or ``timeout_ns`` passed."""
+    """Until a frame comes, the Python side wakes us, or ``timeout_ns`` passed (at most
+    MAX_WAIT_NS)."""
     c = a.cycle[0]
     ts = a.scratch
     timeout_ns = max(0, min(timeout_ns, MAX_WAIT_NS))
@@ -536,18 +544,25 @@ def run_cycle(a: SimArrays) -> int:  # pragma: no cover - jitted
     the number of passes."""
     c = a.cycle[0]
     passes = 0
+    woken_by = -1  # the deadline of the last wait (-1: it did not wait)
     while not c.stop:
-        now = _clock(a)
-        _mailbox(a, now)
-        _take_tx_ring(a, now)
+        start = _clock(a)
+        if woken_by >= 0:
+            stalls.woke(a, woken_by, start)
+        _mailbox(a, start)
+        _take_tx_ring(a, start)
         _receive(a)
         now = _clock(a)
         _service(a, now)
         _transmit(a, now)
+        now = _clock(a)
+        stalls.passed(a, start, now)
         passes += 1
         if c.until_idle and _idle(a):
             break
-        wait = _next_deadline(a) - _clock(a)
+        wait = min(_next_deadline(a) - now, MAX_WAIT_NS)
+        woken_by = -1
         if wait > 0:
+            woken_by = now + wait
             _wait(a, wait)
     return passes

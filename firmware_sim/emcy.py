@@ -7,39 +7,24 @@ the Python side's (firmware_sim/node.py), told of each error code through the ev
 
 from __future__ import annotations
 
+from firmware_sim.events import push_event
 from firmware_sim.frames import COB_INVALID, STATE_OPERATIONAL, STATE_PRE_OPERATIONAL
 from firmware_sim.layout import (
-    EV_A,
     EV_ERROR_HISTORY,
-    EV_KIND,
-    EV_NODE,
     KIND_EMCY,
     O_EMCY_COB,
     O_ERROR_REGISTER,
     O_SILENT,
-    RING_ROWS,
     SimArrays,
     cyclic,
 )
 from firmware_sim.wire import enqueue
 
-__all__ = ["ERROR_REGISTER_COMMUNICATION", "ERROR_REGISTER_GENERIC", "emcy", "push_event"]
+__all__ = ["ERROR_REGISTER_COMMUNICATION", "ERROR_REGISTER_GENERIC", "emcy"]
 
 EMCY_DLC = 8
 ERROR_REGISTER_GENERIC = 0x01
 ERROR_REGISTER_COMMUNICATION = 0x10
-
-
-@cyclic
-def push_event(a: SimArrays, kind: int, node: int, value: int) -> None:  # pragma: no cover
-    head = a.events_head
-    if head[0] - head[1] >= RING_ROWS:
-        return  # Python has not drained 256 events: it is gone or stuck; the bus goes on
-    row = a.events[head[0] % RING_ROWS]
-    row[EV_KIND] = kind
-    row[EV_NODE] = node
-    row[EV_A] = value
-    head[0] += 1
 
 
 @cyclic
@@ -50,7 +35,7 @@ def emcy(
     0x1001/0x1003 up to date; code 0 is the error reset."""
     a.obj[node, O_ERROR_REGISTER] = error_register
     if error_code != 0:
-        push_event(a, EV_ERROR_HISTORY, node, error_code)
+        push_event(a, EV_ERROR_HISTORY, node, error_code, 0)
     cob = int(a.obj[node, O_EMCY_COB])
     state = a.nodes[node].nmt
     if cob & COB_INVALID or state not in (STATE_PRE_OPERATIONAL, STATE_OPERATIONAL):

@@ -247,7 +247,12 @@ CYCLE_DT = np.dtype(
         ("sync_lost_periods", np.int64),
         ("last_sync_ns", np.int64),  # -1: none yet
         ("sync_period_ns", np.float64),  # measured (0: not yet)
-        ("max_catch_up_ns", np.int64),
+        # the stall watch (firmware_sim/stalls.py): the worst of each, and how many stalls
+        ("stall_report_ns", np.int64),  # a stall this long or longer is reported
+        ("stalls", np.int64),
+        ("wake_late_max_ns", np.int64),
+        ("pass_max_ns", np.int64),
+        ("sync_gap_max_ns", np.int64),
         # counters
         ("syncs", np.int64),
         ("stale_syncs", np.int64),
@@ -303,8 +308,9 @@ KIND_PYTHON = 3  # SDO answers, boot-up: sent by the Python side
 RING_ROWS = 256
 RX_COB, RX_DLC, RX_DATA, RX_TIME_NS, RX_SIZE = 0, 1, 2, 3, 4  # to Python (data: one word)
 TX_COB, TX_DLC, TX_DATA, TX_NODE, TX_SIZE = 0, 1, 2, 3, 4  # from Python
-EV_KIND, EV_NODE, EV_A, EV_SIZE = 0, 1, 2, 3  # events to Python
-EV_ERROR_HISTORY = 1  # an EMCY with this error code: 0x1003 gets it (a Python object)
+EV_KIND, EV_NODE, EV_A, EV_B, EV_SIZE = 0, 1, 2, 3, 4  # events to Python
+EV_ERROR_HISTORY = 1  # an EMCY with this error code (EV_A): 0x1003 gets it (a Python object)
+EV_STALL = 2  # firmware_sim/stalls.py: EV_NODE the STALL_* kind, EV_A how much, EV_B when (ns)
 
 
 class SimArrays(NamedTuple):

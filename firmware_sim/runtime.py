@@ -48,9 +48,11 @@ from firmware_sim.faults import FAULT_INDEX, Injection
 from firmware_sim.layout import (
     DRIVE,
     EV_A,
+    EV_B,
     EV_ERROR_HISTORY,
     EV_KIND,
     EV_NODE,
+    EV_STALL,
     RING_ROWS,
     ROUTE_HEARTBEAT,
     ROUTE_OWN,
@@ -74,6 +76,7 @@ from firmware_sim.node import Node, nmt_state_name
 from firmware_sim.objects import ObjectStore
 from firmware_sim.physics import init_leg
 from firmware_sim.sensor import AngleSensor, seed_noise, sensor_boot_values
+from firmware_sim.stalls import COUNTERS, STALL_REPORT_NS, describe_stall
 from kneectl.bus import native
 from kneectl.config import Config
 
@@ -183,7 +186,10 @@ class Simulator:
         seed: int = 1,
         monitor: Monitor | None = None,
         wire_time: bool = True,
+        on_stall: Callable[[str], None] | None = None,
     ) -> None:
+        """``on_stall`` gets a line for each stall the cycle reports (firmware_sim/stalls.py),
+        from the Python side's thread."""
         self.cfg = cfg
         sim = cfg.simulator
         arrays = new_arrays(native.receive_buffer().size)
@@ -196,6 +202,8 @@ class Simulator:
         c["idle_tick_ns"] = round(sim.idle_tick_s * 1e9)
         c["sync_lost_periods"] = sim.sync_lost_periods
         c["wire_model"] = 1 if wire_time else 0
+        c["stall_report_ns"] = STALL_REPORT_NS
+        self.on_stall = on_stall
         c["bitrate"] = cfg.bus.bitrate
         self.link = CycleLink(arrays)
         drive_store = ObjectStore(load_od(DRIVE_EDS, cfg.bus.drive_node_id), drive_boot_values(cfg))
@@ -335,6 +343,7 @@ class Simulator:
         if self._thread is not None:
             self._thread.join(STOP_TIMEOUT_S)
         self.link.threaded = False
+        self._drain_events()  # what the cycle reported last (a stall: on_stall)
 
     @property
     def running(self) -> bool:
@@ -378,6 +387,11 @@ class Simulator:
             row = self.arrays.events[head[1] % RING_ROWS]
             if row[EV_KIND] == EV_ERROR_HISTORY:
                 self.nodes[int(row[EV_NODE])].push_error(int(row[EV_A]))
+            elif row[EV_KIND] == EV_STALL and self.on_stall is not None:
+                started_ns = int(self.arrays.cycle[0]["started_ns"])
+                self.on_stall(
+                    describe_stall(int(row[EV_NODE]), int(row[EV_A]), int(row[EV_B]), started_ns)
+                )
             head[1] += 1
 
     def _drain_rx(self) -> bool:
@@ -430,6 +444,11 @@ class Simulator:
     @property
     def sync_count(self) -> int:
         return int(self.arrays.cycle[0]["syncs"])
+
+    def counters(self) -> dict[str, int]:
+        """The cycle's counters and the stall watch's worst figures (stalls.COUNTERS)."""
+        c = self.arrays.cycle[0]
+        return {name: int(c[name]) for name in COUNTERS}
 
     def snapshot(self, now: float) -> Snapshot:
         a = self.arrays

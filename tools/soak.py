@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -122,18 +123,30 @@ def excursions(
     return found
 
 
+def _runs(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The first row and the length of each run of consecutive True."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], flags.astype(np.int8), [0]))))
+    return edges[0::2], edges[1::2] - edges[0::2]
+
+
 def longest_run(flags: np.ndarray) -> int:
     """The longest run of consecutive True."""
-    edges = np.flatnonzero(np.diff(np.concatenate(([0], flags.astype(np.int8), [0]))))
-    runs = edges[1::2] - edges[0::2]
-    return int(runs.max()) if len(runs) else 0
+    _, lengths = _runs(flags)
+    return int(lengths.max()) if len(lengths) else 0
 
 
-def missing_margins(missing: np.ndarray, window: int) -> dict[str, dict[str, int]]:
-    """Per node, the longest run of rows with a PDO missing and the most rows with one in any
-    ``window`` rows in a row: what the daemon's two rules for a missing PDO (N in a row, N of
-    M) saw at their worst, to hold against the profile's limits. Over the trial rows (every
-    cycle with the torque on, in order)."""
+def longest_run_start(flags: np.ndarray) -> int:
+    """The first row of the longest run of consecutive True (the earliest of equals); -1 if
+    none."""
+    starts, lengths = _runs(flags)
+    return int(starts[np.argmax(lengths)]) if len(lengths) else -1
+
+
+def missing_margins(missing: np.ndarray, window: int) -> dict[str, dict[str, Any]]:
+    """Per node, the longest run of rows with a PDO missing (and its first row, -1: none) and
+    the most rows with one in any ``window`` rows in a row: what the daemon's two rules for a
+    missing PDO (N in a row, N of M) saw at their worst, to hold against the profile's
+    limits. Over the trial rows (every cycle with the torque on, in order)."""
     out = {}
     for node, bits in (("drive", GOT_DRIVE), ("sensor", GOT_SENSOR)):  # ``missing``'s bits
         flags = (missing.astype(np.int64) & bits) != 0
@@ -141,8 +154,50 @@ def missing_margins(missing: np.ndarray, window: int) -> dict[str, dict[str, int
             most = int(np.convolve(flags, np.ones(window, np.int64), "valid").max())
         else:
             most = int(np.count_nonzero(flags))
-        out[node] = {"longest_run": longest_run(flags), "most_in_window": most}
+        out[node] = {
+            "longest_run": longest_run(flags),
+            "longest_run_row": longest_run_start(flags),
+            "most_in_window": most,
+        }
     return out
+
+
+STALL_LINE = re.compile(
+    r"stall: (?P<what>.*?) at t [\d.]+ s \(CLOCK_MONOTONIC (?P<mono>[\d.]+) s\)"
+)
+COUNTERS_PREFIX = "firmware-sim: counters: "
+
+
+def simulator_report(log_text: str) -> tuple[list[dict[str, Any]], str | None]:
+    """firmware_sim's stall lines (firmware_sim/stalls.py: what, how long, CLOCK_MONOTONIC)
+    and its counters line at exit (None if it wrote none: it was killed)."""
+    stalls = []
+    for m in STALL_LINE.finditer(log_text):
+        amount = re.search(r"([\d.]+) ms", m["what"])
+        ms = float(amount[1]) if amount else None
+        stalls.append({"what": m["what"], "ms": ms, "mono_s": float(m["mono"])})
+    counters = None
+    for line in log_text.splitlines():
+        if line.startswith(COUNTERS_PREFIX):
+            counters = line[len(COUNTERS_PREFIX) :]
+    return stalls, counters
+
+
+def udp_counters() -> dict[str, int]:
+    """The host's UDP counters (/proc/net/snmp): datagrams dropped for a full receive or send
+    buffer are counted there, whichever socket they were for."""
+    try:
+        rows = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines()]
+    except OSError:
+        return {}
+    udp = [row[1:] for row in rows if row and row[0] == "Udp:"]
+    return dict(zip(udp[0], map(int, udp[1]), strict=True)) if len(udp) >= 2 else {}
+
+
+def stalls_near(
+    stalls: list[dict[str, Any]], soak_t_s: float, within_s: float
+) -> list[dict[str, Any]]:
+    return [s for s in stalls if abs(s["t_s"] - soak_t_s) <= within_s]
 
 
 def main() -> int:
@@ -171,6 +226,11 @@ def main() -> int:
         tmpdir = Path(tempfile.mkdtemp(prefix="kneectl-soak-"))
     ok = False
     try:
+        # both cycles compiled into numba's cache first: a cold cache (any change to the
+        # packages' sources) takes longer than the daemon waits for the drive's boot-up
+        warm = [sys.executable, str(ROOT / "tools" / "warm_numba_cache.py")]
+        subprocess.run(warm, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        udp_before = udp_counters()
         sim_log = (tmpdir / "firmware_sim.log").open("wb")
         sim = subprocess.Popen(
             [
@@ -207,6 +267,7 @@ def main() -> int:
             gaits = 0
             while time.monotonic() - start < seconds:
                 status = client.request({"cmd": "status"})["status"]
+                now = time.monotonic()
                 gait_of_status = gaits  # the gait this status belongs to (before a new one)
                 if status["state"] == "ENABLED":
                     gait = {"cmd": "gait", "speed_kph": 1.0, "cycles": 20, "detach": True}
@@ -214,7 +275,9 @@ def main() -> int:
                     gaits += int(reply["ok"])
                 samples.append(
                     {
-                        "t_s": time.monotonic() - start,
+                        "t_s": now - start,
+                        "mono_s": now,
+                        "loop_time_s": status["loop_time_s"],
                         "rss_kb": rss_kb(daemon.pid),
                         "state": status["state"],
                         "cycles": status["loop_cycles"],
@@ -235,12 +298,23 @@ def main() -> int:
             daemon.send_signal(signal.SIGTERM)
             exit_code = daemon.wait(20)
         finally:
-            for proc in (daemon, sim):
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
+            if daemon.poll() is None:
+                daemon.kill()
+                daemon.wait()
+            sim.send_signal(signal.SIGTERM)  # it writes its counters as it ends
+            try:
+                sim.wait(10)
+            except subprocess.TimeoutExpired:
+                sim.kill()
+                sim.wait()
             sim_log.close()
             daemon_log.close()
+        udp_after = udp_counters()
+        sim_stalls, sim_counters = simulator_report(
+            (tmpdir / "firmware_sim.log").read_text(errors="replace")
+        )
+        for stall in sim_stalls:
+            stall["t_s"] = stall["mono_s"] - start  # the soak's time, as the samples'
         # the trials (every cycle with the torque on; kneectl/trials.py), not the idle heartbeat
         data = np.concatenate([read_trial(t.base) for t in list_trials(tmpdir)])
         wanted = ("t_s", "state", "z1_deg", "sync_late_us", "missing")
@@ -253,6 +327,13 @@ def main() -> int:
         over_1_deg = excursions(t_s, running, np.abs(z1_deg), missing, sync_late_us)
         limits = load_config(config).limits
         margins = missing_margins(missing, limits.window_cycles)
+        # the daemon's loop time (telemetry t_s) on the soak's clock, from the status samples
+        offset_s = float(np.median([s["mono_s"] - s["loop_time_s"] for s in samples])) - start
+        for m in margins.values():
+            at = float(t_s[m["longest_run_row"]]) + offset_s if m["longest_run_row"] >= 0 else None
+            m["longest_run_t_s"] = at
+            m["simulator_stalls_within_1_s"] = stalls_near(sim_stalls, at, 1.0) if at else []
+        udp = {k: udp_after[k] - udp_before[k] for k in udp_after if k in udp_before}
         # the same measure as the bare loop's: SYNCs more than a period late
         daemon_late = int(np.sum(np.diff(sync_s) > 2 * 0.001))
         bare = run_bare(
@@ -299,6 +380,9 @@ def main() -> int:
                 "in_window_max": limits.pdo_missing_in_window_max,
                 "window_cycles": limits.window_cycles,
             },
+            "simulator_counters": sim_counters,
+            "simulator_stalls": sim_stalls,
+            "udp_counters_delta": udp,
             "bare_loop": bare,
             "pass": ok,
             "run_dir": str(tmpdir),
@@ -342,6 +426,30 @@ def main() -> int:
         )
         + f" (the profile faults at {limits.pdo_missing_cycles} in a row, more than "
         f"{limits.pdo_missing_in_window_max} in {limits.window_cycles})"
+    )
+    print(f"- simulator: {sim_counters or 'no counters (it did not end on SIGTERM)'}")
+    longest = sorted((x for x in sim_stalls if x["ms"] is not None), key=lambda x: -x["ms"])
+    print(
+        f"- simulator stalls reported (firmware_sim/stalls.py): {len(sim_stalls)}"
+        + (
+            "; the longest: "
+            + "; ".join(f"{x['what']} at {x['t_s']:.1f} s" for x in longest[:5])
+            if longest
+            else ""
+        )
+    )
+    for node, m in margins.items():
+        if m["longest_run"] >= 3 and m["longest_run_t_s"] is not None:
+            near = m["simulator_stalls_within_1_s"]
+            print(
+                f"- {node}'s longest run of missing PDOs began at {m['longest_run_t_s']:.2f} s; "
+                "simulator stalls within 1 s of it: "
+                + ("; ".join(f"{x['what']} at {x['t_s']:.2f} s" for x in near) or "none")
+            )
+    dropped = {k: v for k, v in udp.items() if k.endswith("Errors") and v}
+    print(
+        "- the host's UDP errors over the run (/proc/net/snmp): "
+        + (", ".join(f"{k} +{v}" for k, v in dropped.items()) or "none")
     )
     if over_1_deg:
         stalled = [

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import signal
 import subprocess
@@ -83,3 +84,21 @@ def test_monitor_line(start_firmware_sim: StartSim) -> None:
     assert len(lines) >= 3, sim.log()
     assert "drive PRE-OPERATIONAL SWITCH ON DISABLED" in lines[-1]
     assert "angle" in lines[-1] and "torque" in lines[-1] and "SYNC" in lines[-1]
+
+
+def test_a_stopped_simulator_reports_the_stall_and_its_counters_at_exit(
+    start_firmware_sim: StartSim,
+) -> None:
+    """SIGSTOP for 0.1 s, as a machine that does not run the process: its cycle wakes at
+    least ~98 ms after a deadline at most 2 ms away (simulator.idle_tick_s), and says so."""
+    sim: SimProcess = start_firmware_sim()
+    sim.proc.send_signal(signal.SIGSTOP)
+    time.sleep(0.1)
+    sim.proc.send_signal(signal.SIGCONT)
+    time.sleep(0.2)
+    assert sim.stop() == 0, sim.log()
+    log = sim.log()
+    woke = [float(m) for m in re.findall(r"stall: the cycle woke ([\d.]+) ms after", log)]
+    assert woke and max(woke) >= 90.0, log
+    counters = re.search(r"firmware-sim: counters: .* late wake ([\d.]+) ms", log)
+    assert counters and float(counters[1]) >= 90.0, log

@@ -1,0 +1,133 @@
+"""The stall watch: when the simulator did not run as firmware would, and for how long.
+
+A drive's firmware answers every SYNC within its cycle; this simulator is a process that the
+machine can stop (another process on its CPU, the hypervisor, a page fault). When the master
+then faults on missing PDOs, the question is whose stall it was: the simulator's (it woke
+late, or a pass of its loop took long), the master's or the transport's (no SYNC arrived
+for a while), or the bus backed up (SYNCs queued behind each other, answered only the
+newest: cycle.py's catch-up). The cycle measures all four at no cost worth counting (a
+clock read per pass, vDSO, ~25 ns), keeps the worst of each in its counters, and hands each
+one of ``stall_report_ns`` or more (default :data:`STALL_REPORT_NS`) to the Python side
+through the event ring, which writes a line of it on stderr with its time
+(:func:`describe_stall`); at exit the simulator writes its counters (:func:`format_counters`).
+tools/soak.py puts both in its report.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from firmware_sim.events import push_event
+from firmware_sim.layout import EV_STALL, SimArrays, cyclic
+
+__all__ = [
+    "STALL_PASS",
+    "STALL_REPORT_NS",
+    "STALL_STALE_SYNCS",
+    "STALL_SYNC_GAP",
+    "STALL_WAKE",
+    "describe_stall",
+    "format_counters",
+    "passed",
+    "stale",
+    "sync_gap",
+    "woke",
+]
+
+STALL_WAKE = 1  # woke this long after its deadline: the thread was not run (CPU, machine)
+STALL_PASS = 2  # one pass of the loop took this long: stopped in the middle of it
+STALL_SYNC_GAP = 3  # this long between two SYNCs heard: the master's or the transport's stall
+STALL_STALE_SYNCS = 4  # this many SYNCs queued behind a newer one (skipped, not answered)
+STALL_REPORT_NS = 5_000_000  # 5 ms: a fifth of the shipped PDO-missing limit, 5 SYNC periods
+
+COUNTERS = (
+    "syncs",
+    "stale_syncs",
+    "frames_in",
+    "frames_out",
+    "send_errors",
+    "receive_errors",
+    "python_drops",
+    "queue_drops",
+    "stalls",
+    "wake_late_max_ns",
+    "pass_max_ns",
+    "sync_gap_max_ns",
+)
+
+
+@cyclic
+def _report(a: SimArrays, kind: int, amount: int, at_ns: int) -> None:  # pragma: no cover
+    a.cycle[0].stalls += 1
+    push_event(a, EV_STALL, kind, amount, at_ns)
+
+
+@cyclic
+def _over(a: SimArrays, amount_ns: int) -> bool:  # pragma: no cover - jitted
+    limit = a.cycle[0].stall_report_ns
+    return bool(limit > 0 and amount_ns >= limit)
+
+
+@cyclic
+def woke(a: SimArrays, deadline_ns: int, now_ns: int) -> None:  # pragma: no cover - jitted
+    """The cycle's wait for ``deadline_ns`` ended at ``now_ns``."""
+    c = a.cycle[0]
+    late = now_ns - deadline_ns
+    c.wake_late_max_ns = max(c.wake_late_max_ns, late)
+    if _over(a, late):
+        _report(a, STALL_WAKE, late, now_ns)
+
+
+@cyclic
+def passed(a: SimArrays, start_ns: int, end_ns: int) -> None:  # pragma: no cover - jitted
+    """One pass of the loop (mailbox, receive, timers, transmit) ran from start to end."""
+    c = a.cycle[0]
+    took = end_ns - start_ns
+    c.pass_max_ns = max(c.pass_max_ns, took)
+    if _over(a, took):
+        _report(a, STALL_PASS, took, end_ns)
+
+
+@cyclic
+def sync_gap(a: SimArrays, gap_ns: int, now_ns: int) -> None:  # pragma: no cover - jitted
+    """A SYNC heard ``gap_ns`` after the one before it."""
+    c = a.cycle[0]
+    c.sync_gap_max_ns = max(c.sync_gap_max_ns, gap_ns)
+    if _over(a, gap_ns):
+        _report(a, STALL_SYNC_GAP, gap_ns, now_ns)
+
+
+@cyclic
+def stale(a: SimArrays, count: int, now_ns: int) -> None:  # pragma: no cover - jitted
+    """``count`` SYNCs were read queued behind a newer one and skipped."""
+    if count > 0 and a.cycle[0].stall_report_ns > 0:
+        _report(a, STALL_STALE_SYNCS, count, now_ns)
+
+
+def describe_stall(kind: int, amount: int, at_ns: int, started_ns: int) -> str:
+    """One line for the log: what, how much, when (since start-up, and CLOCK_MONOTONIC so
+    that another process's log can be matched against it)."""
+    ms = amount / 1e6
+    what = {
+        STALL_WAKE: f"the cycle woke {ms:.1f} ms after its deadline",
+        STALL_PASS: f"one pass of the cycle took {ms:.1f} ms",
+        STALL_SYNC_GAP: f"no SYNC heard for {ms:.1f} ms",
+        STALL_STALE_SYNCS: f"{amount} SYNCs were queued behind a newer one (not answered)",
+    }.get(kind, f"stall of kind {kind}, {amount}")
+    return (
+        f"stall: {what} at t {(at_ns - started_ns) / 1e9:.3f} s "
+        f"(CLOCK_MONOTONIC {at_ns / 1e9:.3f} s)"
+    )
+
+
+def format_counters(counters: Mapping[str, int], report_ns: int) -> str:
+    """The cycle's counters at exit, one line."""
+    c = counters
+    return (
+        f"counters: SYNCs {c['syncs']} (stale {c['stale_syncs']}), frames in "
+        f"{c['frames_in']} out {c['frames_out']}, send errors {c['send_errors']}, receive "
+        f"errors {c['receive_errors']}, ring drops {c['python_drops']}, queue drops "
+        f"{c['queue_drops']}; stalls of {report_ns / 1e6:g} ms or more {c['stalls']}; "
+        f"longest: late wake {c['wake_late_max_ns'] / 1e6:.2f} ms, pass "
+        f"{c['pass_max_ns'] / 1e6:.2f} ms, SYNC gap {c['sync_gap_max_ns'] / 1e6:.2f} ms"
+    )

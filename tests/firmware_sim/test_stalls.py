@@ -1,0 +1,83 @@
+"""The stall watch (firmware_sim/stalls.py): each kind of stall is measured, kept at its
+worst, and reported once it reaches the threshold; below it, or with the watch off, nothing
+is reported."""
+
+from __future__ import annotations
+
+import re
+import time
+
+from firmware_sim import stalls
+from tests.firmware_sim.rig import SYNC, Rig
+
+MS = 1_000_000
+
+
+def watched(rig: Rig) -> list[str]:
+    lines: list[str] = []
+    rig.sim.on_stall = lines.append
+    return lines
+
+
+def test_a_gap_between_syncs_is_reported_with_its_length() -> None:
+    with Rig() as rig:
+        lines = watched(rig)
+        rig.send(SYNC)
+        rig.step()
+        time.sleep(0.012)
+        rig.send(SYNC)
+        rig.step()
+        assert rig.sim.counters()["sync_gap_max_ns"] >= 12 * MS
+        assert len(lines) == 1, lines
+        match = re.search(r"no SYNC heard for ([\d.]+) ms at t [\d.]+ s", lines[0])
+        assert match and float(match[1]) >= 12.0, lines
+        rig.send(SYNC)  # right behind it: no stall
+        rig.step()
+        assert len(lines) == 1, lines
+        assert rig.sim.counters()["stalls"] == 1
+
+
+def test_syncs_queued_behind_each_other_are_reported_as_stale() -> None:
+    with Rig() as rig:
+        lines = watched(rig)
+        for _ in range(4):
+            rig.send(SYNC)
+        rig.step()
+        assert rig.sim.counters()["stale_syncs"] == 3
+        assert [line for line in lines if "3 SYNCs were queued behind a newer one" in line]
+
+
+def test_a_late_wake_and_a_long_pass_are_reported() -> None:
+    with Rig() as rig:
+        lines = watched(rig)
+        a = rig.sim.arrays
+        stalls.woke(a, 1_000 * MS, 1_007 * MS)
+        stalls.passed(a, 2_000 * MS, 2_006 * MS)
+        stalls.woke(a, 3_000 * MS, 3_001 * MS)  # 1 ms: kept as the worst only if it is
+        rig.step()
+        counters = rig.sim.counters()
+        assert counters["wake_late_max_ns"] == 7 * MS
+        assert counters["pass_max_ns"] >= 6 * MS
+        assert counters["stalls"] == 2
+        assert any("the cycle woke 7.0 ms after its deadline" in line for line in lines), lines
+        assert any("one pass of the cycle took 6.0 ms" in line for line in lines), lines
+
+
+def test_nothing_is_reported_with_the_watch_off_but_the_worst_is_kept() -> None:
+    with Rig() as rig:
+        lines = watched(rig)
+        a = rig.sim.arrays
+        a.cycle[0]["stall_report_ns"] = 0
+        stalls.woke(a, 1_000 * MS, 1_050 * MS)
+        for _ in range(3):
+            rig.send(SYNC)
+        rig.step()
+        assert lines == []
+        assert rig.sim.counters()["stalls"] == 0
+        assert rig.sim.counters()["wake_late_max_ns"] == 50 * MS
+
+
+def test_the_counters_line_names_each_figure() -> None:
+    counters = dict.fromkeys(stalls.COUNTERS, 0) | {"wake_late_max_ns": 56_200_000, "stalls": 2}
+    line = stalls.format_counters(counters, stalls.STALL_REPORT_NS)
+    assert "stalls of 5 ms or more 2" in line and "late wake 56.20 ms" in line
