@@ -16,7 +16,8 @@ Each pass:
 5. ``ppoll`` on the socket and the wake-up eventfd until the next of those deadlines.
 
 Around it the stall watch (firmware_sim/stalls.py) times the pass, the wake-up against its
-deadline, and the gap between SYNCs: a simulator that did not run as firmware would says so.
+deadline, and the gap between SYNCs, so that the simulator tells when it did not run as
+firmware would.
 
 At a SYNC: the leg is integrated to the SYNC's time, the live objects are read from it, the
 synchronous TPDOs are packed as the master mapped them and queued, and only then do the

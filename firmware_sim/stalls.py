@@ -38,7 +38,7 @@ STALL_WAKE = 1  # woke this long after its deadline: the thread was not run (CPU
 STALL_PASS = 2  # one pass of the loop took this long: stopped in the middle of it
 STALL_SYNC_GAP = 3  # this long between two SYNCs heard: the master's or the transport's stall
 STALL_STALE_SYNCS = 4  # this many SYNCs queued behind a newer one (skipped, not answered)
-STALL_REPORT_NS = 5_000_000  # 5 ms: a fifth of the shipped PDO-missing limit, 5 SYNC periods
+STALL_REPORT_NS = 5_000_000  # 5 SYNC periods, a fifth of the bench profile's PDO-missing limit
 
 COUNTERS = (
     "syncs",
@@ -99,8 +99,9 @@ def sync_gap(a: SimArrays, gap_ns: int, now_ns: int) -> None:  # pragma: no cove
 
 @cyclic
 def stale(a: SimArrays, count: int, now_ns: int) -> None:  # pragma: no cover - jitted
-    """``count`` SYNCs were read queued behind a newer one and skipped."""
-    if count > 0 and a.cycle[0].stall_report_ns > 0:
+    """``count`` SYNCs were read queued behind a newer one and skipped: reported when they
+    stand for ``stall_report_ns`` or more of the measured SYNC period."""
+    if count > 0 and _over(a, int(count * a.cycle[0].sync_period_ns)):
         _report(a, STALL_STALE_SYNCS, count, now_ns)
 
 
@@ -112,7 +113,8 @@ def describe_stall(kind: int, amount: int, at_ns: int, started_ns: int) -> str:
         STALL_WAKE: f"the cycle woke {ms:.1f} ms after its deadline",
         STALL_PASS: f"one pass of the cycle took {ms:.1f} ms",
         STALL_SYNC_GAP: f"no SYNC heard for {ms:.1f} ms",
-        STALL_STALE_SYNCS: f"{amount} SYNCs were queued behind a newer one (not answered)",
+        STALL_STALE_SYNCS: f"{amount} SYNC{'s were' if amount != 1 else ' was'} queued behind "
+        "a newer one (not answered)",
     }.get(kind, f"stall of kind {kind}, {amount}")
     return (
         f"stall: {what} at t {(at_ns - started_ns) / 1e9:.3f} s "

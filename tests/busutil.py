@@ -32,6 +32,7 @@ from pathlib import Path
 import can
 
 from firmware_sim.bus import BusSpec, open_bus, parse_bus_spec
+from kneectl.bus.nmt import wait_for_bootups
 
 __all__ = [
     "ENV_BOOT_TIMEOUT",
@@ -225,17 +226,13 @@ def running_firmware_sim(
     )
     sim = SimProcess(spec, proc, log_path)
     try:
-        waiting = {0x700 + n for n in boot_nodes}
-        end = time.monotonic() + boot_timeout_s
-        while waiting and time.monotonic() < end and proc.poll() is None:
-            msg = watcher.recv(0.1)
-            if msg is not None and msg.arbitration_id in waiting and bytes(msg.data) == b"\0":
-                waiting.discard(msg.arbitration_id)
+        silent = wait_for_bootups(watcher, boot_nodes, boot_timeout_s, lambda: sim.alive)
         watcher.shutdown()
-        if waiting:
+        if silent:
             raise RuntimeError(
-                f"firmware_sim on {spec} did not boot ({sorted(hex(c) for c in waiting)} "
-                f"missing, exit status {proc.poll()}); its output:\n{sim.log()}"
+                f"firmware_sim on {spec} did not boot (no boot-up from node "
+                f"{', '.join(map(str, sorted(silent)))}, exit status {proc.poll()}); its "
+                f"output:\n{sim.log()}"
             )
         yield sim
     finally:

@@ -352,7 +352,9 @@ def verdict(runs: list[dict[str, Any]], wire_us: float) -> dict[str, Any]:
     for k in range(max(r["round"] for r in runs) + 1):
         by = {r["name"]: r for r in runs if r["round"] == k}
         floor, old = by["echo"]["p99_us"], by["python path"]["p99_us"]
-        row: dict[str, Any] = {"round": k + 1}
+        # the best any responder on this transport can do against the Python-path goal
+        floor_vs_old = round(floor / old, 2) if None not in (floor, old) else None
+        row: dict[str, Any] = {"round": k + 1, "echo_vs_python_path": floor_vs_old}
         for name, minus in (("compiled", 0.0), ("compiled + wire", wire_us)):
             p99 = by[name]["p99_us"]
             if None in (floor, old, p99):
@@ -386,14 +388,15 @@ def markdown(paths: list[Path]) -> str:
         out.append("")
         out.append(f"wire time of the 3 TPDOs: {r['verdict']['wire_time_us']} µs\n")
         out.append("| round | compiled p99 / echo | / Python path | compiled + wire, p99 minus "
-                   "the wire time / echo | / Python path | goals met |")
-        out.append("|---|---|---|---|---|---|")
+                   "the wire time / echo | / Python path | goals met | the floor: echo / "
+                   "Python path |")
+        out.append("|---|---|---|---|---|---|---|")
         for v in r["verdict"]["rounds"]:
             a, b = v["compiled"], v["compiled + wire"]
             met = bool(a and b and a["goal_met"] and b["goal_met"])
             out.append(f"| {v['round']} | {a and a['vs_echo']} | {a and a['vs_python_path']} | "
                        f"{b and b['vs_echo']} | {b and b['vs_python_path']} | "
-                       f"{'yes' if met else 'no'} |")
+                       f"{'yes' if met else 'no'} | {v.get('echo_vs_python_path')} |")
         out.append("")
     return "\n".join(out)
 

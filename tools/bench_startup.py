@@ -50,6 +50,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from kneectl.bus.nmt import wait_for_bootups  # noqa: E402
 from kneectl.bus.spec import open_bus, parse_bus  # noqa: E402
 from kneectl.config import BENCH_PROFILE, default_config_path, edited_yaml, profile_changes  # noqa: E402
 
@@ -211,14 +212,11 @@ def firmware_sim(python: str, cwd: Path, config: Path, bus: str, log: Path) -> I
             cwd=cwd,
         )
         try:
-            waiting = {0x701, 0x702}
-            end = time.monotonic() + SIM_BOOT_TIMEOUT_S
-            while waiting and time.monotonic() < end and proc.poll() is None:
-                msg = watcher.recv(0.1)
-                if msg is not None and msg.arbitration_id in waiting and bytes(msg.data) == b"\0":
-                    waiting.discard(msg.arbitration_id)
+            silent = wait_for_bootups(
+                watcher, (1, 2), SIM_BOOT_TIMEOUT_S, lambda: proc.poll() is None
+            )
             watcher.shutdown()  # not one more receiver of the runs' traffic
-            if waiting:
+            if silent:
                 raise RuntimeError(
                     f"firmware_sim did not boot (exit status {proc.poll()}): see {log}"
                 )

@@ -23,6 +23,7 @@ pass and kept after a failure (its path printed), so that a fault can be read af
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import re
@@ -43,7 +44,8 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 from bench_loop import run_bare  # noqa: E402
 
-from kneectl.bus.spec import BusSpec  # noqa: E402
+from kneectl.bus.nmt import wait_for_bootups  # noqa: E402
+from kneectl.bus.spec import BusSpec, open_bus  # noqa: E402
 from kneectl.config import (  # noqa: E402
     BENCH_PROFILE,
     edited_yaml,
@@ -60,6 +62,22 @@ RSS_LIMIT_MB = 1.0
 # memory, drops and faults of the software over time, not this VM's scheduling; overruns are
 # counted and compared with the bare reference loop instead of ending the run.
 SOAK_EDITS = {"limits.overruns_in_row": most_lost_cycles(0.001)}  # the envelope's most: 200 ms
+
+
+def steal_s() -> float:
+    """CPU time the hypervisor gave to others while this VM wanted it, all CPUs, seconds
+    (/proc/stat's steal; 0.0 where the kernel does not count it)."""
+    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
+def steal_near(samples: list[dict[str, Any]], soak_t_s: float) -> float | None:
+    """The steal counted between the samples before and after ``soak_t_s`` (~2 s)."""
+    before = [s for s in samples if s["t_s"] <= soak_t_s]
+    after = [s for s in samples if s["t_s"] > soak_t_s]
+    if not before or not after:
+        return None
+    return round(float(after[0]["steal_s"] - before[-1]["steal_s"]), 3)
 
 
 def rss_kb(pid: int) -> int:
@@ -232,6 +250,7 @@ def main() -> int:
         subprocess.run(warm, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         udp_before = udp_counters()
         sim_log = (tmpdir / "firmware_sim.log").open("wb")
+        watcher = open_bus(spec)  # for the simulator's boot-up: it listens from then on
         sim = subprocess.Popen(
             [
                 sys.executable,
@@ -248,7 +267,12 @@ def main() -> int:
             stderr=subprocess.STDOUT,
             cwd=ROOT,
         )
-        time.sleep(2.0)
+        silent = wait_for_bootups(watcher, (1, 2), 120.0, lambda: sim.poll() is None)
+        watcher.shutdown()
+        if silent:
+            sim.kill()
+            sim.wait()
+            raise RuntimeError(f"firmware_sim did not boot: see {tmpdir / 'firmware_sim.log'}")
         daemon_log = (tmpdir / "daemon.log").open("wb")
         sock = str(tmpdir / "control.sock")
         config = tmpdir / "kneectl.yaml"  # this machine's stalls are not what a soak tests
@@ -279,6 +303,7 @@ def main() -> int:
                         "mono_s": now,
                         "loop_time_s": status["loop_time_s"],
                         "rss_kb": rss_kb(daemon.pid),
+                        "steal_s": steal_s(),
                         "state": status["state"],
                         "cycles": status["loop_cycles"],
                         "overruns": status["loop_overruns"],
@@ -333,7 +358,9 @@ def main() -> int:
             at = float(t_s[m["longest_run_row"]]) + offset_s if m["longest_run_row"] >= 0 else None
             m["longest_run_t_s"] = at
             m["simulator_stalls_within_1_s"] = stalls_near(sim_stalls, at, 1.0) if at else []
+            m["steal_s_around"] = steal_near(samples, at) if at else None
         udp = {k: udp_after[k] - udp_before[k] for k in udp_after if k in udp_before}
+        steal = [b["steal_s"] - a["steal_s"] for a, b in itertools.pairwise(samples)]
         # the same measure as the bare loop's: SYNCs more than a period late
         daemon_late = int(np.sum(np.diff(sync_s) > 2 * 0.001))
         bare = run_bare(
@@ -383,6 +410,8 @@ def main() -> int:
             "simulator_counters": sim_counters,
             "simulator_stalls": sim_stalls,
             "udp_counters_delta": udp,
+            "steal_s_total": round(samples[-1]["steal_s"] - samples[0]["steal_s"], 3),
+            "steal_s_most_between_samples": round(max(steal), 3) if steal else None,
             "bare_loop": bare,
             "pass": ok,
             "run_dir": str(tmpdir),
@@ -442,10 +471,15 @@ def main() -> int:
         if m["longest_run"] >= 3 and m["longest_run_t_s"] is not None:
             near = m["simulator_stalls_within_1_s"]
             print(
-                f"- {node}'s longest run of missing PDOs began at {m['longest_run_t_s']:.2f} s; "
+                f"- {node}'s longest run of missing PDOs began at {m['longest_run_t_s']:.2f} s "
+                f"(steal between the status samples around it: {m['steal_s_around']} s); "
                 "simulator stalls within 1 s of it: "
                 + ("; ".join(f"{x['what']} at {x['t_s']:.2f} s" for x in near) or "none")
             )
+    print(
+        f"- steal (/proc/stat, the hypervisor's): {result['steal_s_total']} s over the run, "
+        f"at most {result['steal_s_most_between_samples']} s between two status samples (~1 s)"
+    )
     dropped = {k: v for k, v in udp.items() if k.endswith("Errors") and v}
     print(
         "- the host's UDP errors over the run (/proc/net/snmp): "

@@ -7,9 +7,17 @@ same way). Both are IntEnums, so the jitted cycle compares with them as with pla
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Iterable
 from enum import IntEnum
+from typing import TYPE_CHECKING
 
-__all__ = ["STATE_MASK", "NmtCommand", "NmtState", "state_name"]
+from kneectl.bus.layout import HEARTBEAT_BASE
+
+if TYPE_CHECKING:
+    import can
+
+__all__ = ["STATE_MASK", "NmtCommand", "NmtState", "state_name", "wait_for_bootups"]
 
 
 class NmtState(IntEnum):
@@ -40,3 +48,21 @@ def state_name(state: int) -> str | None:
     """'OPERATIONAL', 'PRE-OPERATIONAL', ... for a reported state byte; None for no state yet
     (the cycle's -1) or a value CiA 301 does not define."""
     return _STATE_NAMES.get(state)
+
+
+def wait_for_bootups(
+    bus: can.BusABC,
+    node_ids: Iterable[int],
+    timeout_s: float,
+    alive: Callable[[], bool] = lambda: True,
+) -> set[int]:
+    """Listen on ``bus`` until every node of ``node_ids`` has sent its boot-up message
+    (COB-ID 0x700 + node-id, one data byte 00), ``timeout_s`` has passed, or ``alive`` says
+    the process that should send them has ended; the node-ids not heard."""
+    waiting = {HEARTBEAT_BASE + node for node in node_ids}
+    end = time.monotonic() + timeout_s
+    while waiting and time.monotonic() < end and alive():
+        msg = bus.recv(0.1)
+        if msg is not None and msg.arbitration_id in waiting and bytes(msg.data) == b"\0":
+            waiting.discard(msg.arbitration_id)
+    return {cob - HEARTBEAT_BASE for cob in waiting}

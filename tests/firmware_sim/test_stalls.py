@@ -37,14 +37,24 @@ def test_a_gap_between_syncs_is_reported_with_its_length() -> None:
         assert rig.sim.counters()["stalls"] == 1
 
 
-def test_syncs_queued_behind_each_other_are_reported_as_stale() -> None:
+def test_syncs_queued_behind_each_other_are_reported_when_they_stand_for_5_ms() -> None:
     with Rig() as rig:
         lines = watched(rig)
-        for _ in range(4):
+        for _ in range(2):  # a SYNC period measured: ~1 ms
+            rig.send(SYNC)
+            rig.step()
+            time.sleep(0.001)
+        queued = [line for line in lines if "queued behind" in line]
+        for _ in range(3):  # two stale: ~2 ms behind the bus, under the threshold
             rig.send(SYNC)
         rig.step()
-        assert rig.sim.counters()["stale_syncs"] == 3
-        assert [line for line in lines if "3 SYNCs were queued behind a newer one" in line]
+        assert rig.sim.counters()["stale_syncs"] == 2
+        assert [line for line in lines if "queued behind" in line] == queued
+        for _ in range(6):  # five stale: at least 5 ms behind
+            rig.send(SYNC)
+        rig.step()
+        assert rig.sim.counters()["stale_syncs"] == 7
+        assert [line for line in lines if "5 SYNCs were queued behind a newer one" in line]
 
 
 def test_a_late_wake_and_a_long_pass_are_reported() -> None:

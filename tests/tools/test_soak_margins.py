@@ -65,3 +65,11 @@ def test_the_simulator_log_is_read_for_stalls_and_counters() -> None:
 def test_the_hosts_udp_counters_are_read() -> None:
     counters = tool_module("soak").udp_counters()
     assert {"InDatagrams", "RcvbufErrors", "SndbufErrors"} <= counters.keys()
+
+
+def test_steal_is_read_and_taken_between_the_samples_around_a_time() -> None:
+    soak = tool_module("soak")
+    assert soak.steal_s() >= 0.0
+    samples = [{"t_s": t, "steal_s": s} for t, s in ((1.0, 5.0), (2.0, 5.5), (3.0, 7.0))]
+    assert soak.steal_near(samples, 2.4) == 1.5
+    assert soak.steal_near(samples, 3.5) is None
