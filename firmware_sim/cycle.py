@@ -298,10 +298,12 @@ def _sync_seen(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
 @cyclic
 def _on_sync(a: SimArrays, route: int, now_ns: int) -> None:  # pragma: no cover - jitted
     advance_leg(a.plant, a.leg, a.leg_state, now_ns)
+    queued_before = a.cycle[0].queued
     for node in range(NODES):
         if route & (ROUTE_SYNC << node):
             device.refresh(a, node)
             pdo.sync_tpdos(a, node, now_ns)
+    stalls.answer_queued(a, queued_before, now_ns)
     _sync_seen(a, now_ns)
     for node in range(NODES):
         if route & (ROUTE_SYNC << node):
@@ -498,9 +500,10 @@ def _transmit(a: SimArrays, now_ns: int) -> None:  # pragma: no cover - jitted
         if row < 0:
             return
         r = a.queue[row]
-        cob, dlc, word, sender = r.cob, r.dlc, r.data, r.node
+        cob, dlc, word, sender, order = r.cob, r.dlc, r.data, r.node, r.order
         r.used = 0
         _send_frame(a, cob, dlc, word)
+        stalls.frame_sent(a, order, now_ns)
         route = int(a.routes[cob & 0x7FF])
         _deliver(a, route, cob, dlc, word, sender, now_ns)  # node 1 hears node 2
 

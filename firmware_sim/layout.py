@@ -253,6 +253,15 @@ CYCLE_DT = np.dtype(
         ("wake_late_max_ns", np.int64),
         ("pass_max_ns", np.int64),
         ("sync_gap_max_ns", np.int64),
+        ("answer_late_ns", np.int64),  # a SYNC's TPDOs all out later than this: a late answer
+        ("answer_sync_ns", np.int64),  # the SYNC whose answer is on its way
+        ("answer_first", np.int64),  # queue orders of its TPDOs: first..last
+        ("answer_last", np.int64),
+        ("answer_open", np.int64),  # of them, not yet out
+        ("answer_max_ns", np.int64),
+        ("late_answers", np.int64),
+        ("late_run", np.int64),  # late answers in a row, now
+        ("late_run_max", np.int64),
         # counters
         ("syncs", np.int64),
         ("stale_syncs", np.int64),

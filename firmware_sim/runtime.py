@@ -203,6 +203,7 @@ class Simulator:
         c["sync_lost_periods"] = sim.sync_lost_periods
         c["wire_model"] = 1 if wire_time else 0
         c["stall_report_ns"] = STALL_REPORT_NS
+        c["answer_late_ns"] = round(cfg.daemon.rx_window_s * 1e9)  # the daemon's own window
         self.on_stall = on_stall
         c["bitrate"] = cfg.bus.bitrate
         self.link = CycleLink(arrays)

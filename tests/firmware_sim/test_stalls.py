@@ -8,7 +8,11 @@ import re
 import time
 
 from firmware_sim import stalls
-from tests.firmware_sim.rig import SYNC, Rig
+from firmware_sim.faults import parse_injection
+from tests.firmware_sim.rig import CFG, SYNC, Rig, tpdos
+
+DRIVE, SENSOR = CFG.bus.drive_node_id, CFG.bus.sensor_node_id
+ONE_ANSWER = sorted([0x180 + DRIVE, 0x180 + SENSOR, 0x280 + DRIVE])
 
 MS = 1_000_000
 
@@ -91,3 +95,41 @@ def test_the_counters_line_names_each_figure() -> None:
     counters = dict.fromkeys(stalls.COUNTERS, 0) | {"wake_late_max_ns": 56_200_000, "stalls": 2}
     line = stalls.format_counters(counters, stalls.STALL_REPORT_NS)
     assert "stalls of 5 ms or more 2" in line and "late wake 56.20 ms" in line
+
+
+def test_answers_late_sync_after_sync_are_reported_when_the_run_ends() -> None:
+    """The drive's TPDOs held 900 µs after each SYNC (fault injection), past the daemon's
+    0.8 ms window: every answer is late although the simulator runs; reported as one run
+    once an answer is on time again. The sensor's TPDO goes at once: the answer is out only
+    with the last of the SYNC's TPDOs, whatever their order."""
+    with Rig() as rig:
+        lines = watched(rig)
+        rig.sim.inject(parse_injection("drive.delay_tpdos_us=900"))
+        for _ in range(7):
+            rig.send(SYNC)
+            assert sorted(tpdos(rig.step())) == ONE_ANSWER
+        counters = rig.sim.counters()
+        assert counters["late_answers"] == 7
+        assert counters["answer_max_ns"] >= 900_000
+        assert not [line for line in lines if "answered late" in line]  # the run goes on
+        rig.sim.inject(parse_injection("drive.delay_tpdos_us=0"))
+        rig.send(SYNC)
+        rig.step()
+        counters = rig.sim.counters()
+        assert counters["late_answers"] == 7 and counters["late_run_max"] == 7
+        assert [line for line in lines if "7 SYNCs in a row answered late" in line], lines
+        rig.send(SYNC)  # on time again: no new report
+        rig.step()
+        assert len([line for line in lines if "answered late" in line]) == 1
+
+
+def test_answers_on_time_are_not_late() -> None:
+    with Rig(wire_time=True) as rig:  # 325 µs of wire time: inside the window
+        lines = watched(rig)
+        for _ in range(5):
+            rig.send(SYNC)
+            rig.step()
+        counters = rig.sim.counters()
+        assert counters["late_answers"] == 0
+        assert 300_000 <= counters["answer_max_ns"] < 800_000
+        assert not [line for line in lines if "answered late" in line]
