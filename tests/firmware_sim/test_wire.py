@@ -132,3 +132,21 @@ def test_the_cycle_answers_a_sync_no_sooner_than_the_wire_allows(wire_time: bool
             if wire_time:  # a lower bound: no earlier than the three TPDOs' bits take (the
                 # SYNC's were on the wire before it came)
                 assert took_s >= wire.cycle_wire_ns(1_000_000, (8, 4, 4)) * 1e-9
+
+
+def test_frames_read_at_once_after_a_stall_push_the_answer_back_by_their_bit_time() -> None:
+    """The model's cost of a stall (docs/reliability.md, 2026-12-23): 7 stale SYNCs and the
+    master's 7 RPDO1s, read in one catch-up with the newest SYNC, are counted one after the
+    other from the moment they were read (the transport gives no time of their own), so the
+    answer to the newest SYNC leaves 1.05 ms late: past the window, for this cycle and, by
+    the backlog, the next; not longer."""
+    bus = Bus()
+    t0 = 10_000 * US
+    for _ in range(7):
+        wire.heard(bus.cycle, t0, 0, False)  # a stale SYNC
+        wire.heard(bus.cycle, t0, 4, False)  # the RPDO1 sent after it
+    wire.heard(bus.cycle, t0, 0, False)  # the newest SYNC
+    assert bus.cycle[0]["bus_free_ns"] == t0 + (6 * 55 + 7 * 95 + 55) * US
+    for cob, dlc in ((0x181, 8), (0x182, 4), (0x281, 4)):
+        bus.queue_frame(cob, dlc, t0)
+    assert bus.drain(t0)[-1] == (0x281, t0 + 1375 * US)
