@@ -80,32 +80,34 @@ def _over(a: SimArrays, amount_ns: int) -> bool:  # pragma: no cover - jitted
 
 
 @cyclic
+def _measured(
+    a: SimArrays, kind: int, amount_ns: int, worst_ns: int, at_ns: int
+) -> int:  # pragma: no cover - jitted
+    """Report ``amount_ns`` if it reaches the threshold; the new worst."""
+    if _over(a, amount_ns):
+        _report(a, kind, amount_ns, at_ns)
+    return max(worst_ns, amount_ns)
+
+
+@cyclic
 def woke(a: SimArrays, deadline_ns: int, now_ns: int) -> None:  # pragma: no cover - jitted
     """The cycle's wait for ``deadline_ns`` ended at ``now_ns``."""
     c = a.cycle[0]
-    late = now_ns - deadline_ns
-    c.wake_late_max_ns = max(c.wake_late_max_ns, late)
-    if _over(a, late):
-        _report(a, STALL_WAKE, late, now_ns)
+    c.wake_late_max_ns = _measured(a, STALL_WAKE, now_ns - deadline_ns, c.wake_late_max_ns, now_ns)
 
 
 @cyclic
 def passed(a: SimArrays, start_ns: int, end_ns: int) -> None:  # pragma: no cover - jitted
     """One pass of the loop (mailbox, receive, timers, transmit) ran from start to end."""
     c = a.cycle[0]
-    took = end_ns - start_ns
-    c.pass_max_ns = max(c.pass_max_ns, took)
-    if _over(a, took):
-        _report(a, STALL_PASS, took, end_ns)
+    c.pass_max_ns = _measured(a, STALL_PASS, end_ns - start_ns, c.pass_max_ns, end_ns)
 
 
 @cyclic
 def sync_gap(a: SimArrays, gap_ns: int, now_ns: int) -> None:  # pragma: no cover - jitted
     """A SYNC heard ``gap_ns`` after the one before it."""
     c = a.cycle[0]
-    c.sync_gap_max_ns = max(c.sync_gap_max_ns, gap_ns)
-    if _over(a, gap_ns):
-        _report(a, STALL_SYNC_GAP, gap_ns, now_ns)
+    c.sync_gap_max_ns = _measured(a, STALL_SYNC_GAP, gap_ns, c.sync_gap_max_ns, now_ns)
 
 
 @cyclic

@@ -26,15 +26,16 @@ def watched(rig: Rig) -> list[str]:
 def test_a_gap_between_syncs_is_reported_with_its_length() -> None:
     with Rig() as rig:
         lines = watched(rig)
+        rig.sim.arrays.cycle[0]["stall_report_ns"] = 20 * MS  # above a loaded machine's step
         rig.send(SYNC)
         rig.step()
-        time.sleep(0.012)
+        time.sleep(0.040)
         rig.send(SYNC)
         rig.step()
-        assert rig.sim.counters()["sync_gap_max_ns"] >= 12 * MS
+        assert rig.sim.counters()["sync_gap_max_ns"] >= 40 * MS
         assert len(lines) == 1, lines
         match = re.search(r"no SYNC heard for ([\d.]+) ms at t [\d.]+ s", lines[0])
-        assert match and float(match[1]) >= 12.0, lines
+        assert match and float(match[1]) >= 40.0, lines
         rig.send(SYNC)  # right behind it: no stall
         rig.step()
         assert len(lines) == 1, lines
@@ -44,17 +45,21 @@ def test_a_gap_between_syncs_is_reported_with_its_length() -> None:
 def test_syncs_queued_behind_each_other_are_reported_when_they_stand_for_5_ms() -> None:
     with Rig() as rig:
         lines = watched(rig)
-        for _ in range(2):  # a SYNC period measured: ~1 ms
+        for _ in range(2):  # a SYNC period measured: ~1 ms, more on a loaded machine
             rig.send(SYNC)
             rig.step()
             time.sleep(0.001)
+        # the threshold at 2.5 measured periods (5 ms at 1 ms), so that a slow machine's
+        # longer period does not move the two cases below across it
+        period_ns = float(rig.sim.arrays.cycle[0]["sync_period_ns"])
+        rig.sim.arrays.cycle[0]["stall_report_ns"] = int(2.5 * period_ns)
         queued = [line for line in lines if "queued behind" in line]
-        for _ in range(3):  # two stale: ~2 ms behind the bus, under the threshold
+        for _ in range(3):  # two stale: two periods behind the bus, under the threshold
             rig.send(SYNC)
         rig.step()
         assert rig.sim.counters()["stale_syncs"] == 2
         assert [line for line in lines if "queued behind" in line] == queued
-        for _ in range(6):  # five stale: at least 5 ms behind
+        for _ in range(6):  # five stale: five periods behind
             rig.send(SYNC)
         rig.step()
         assert rig.sim.counters()["stale_syncs"] == 7
