@@ -21,11 +21,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from kneectl.anthropometry import leg_segments
 from kneectl.config import Config
 from kneectl.control.model import gravity_moment_nm, inertia_about_knee_kgm2
+from kneectl.jit import njit
 
 __all__ = [
     "PlantDescription",

@@ -28,13 +28,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from kneectl.config import Config, WearerConfig, replace
 from kneectl.control import kernel as K
 from kneectl.control import trajectory as tr
 from kneectl.control.feasibility import Admission, admit_gait
 from kneectl.control.metrics import rms, torque_hf_rms_nm
+from kneectl.jit import njit
 from kneectl.plant import (
     K_COULOMB,
     K_INERTIA,

@@ -253,7 +253,7 @@ def main() -> int:
     ctl_py = K.ControllerArrays(cfg)
     py_args = [(ctl_py.p, traj, np.array(s), ctl_py.state, ctl_py.w, ctl_py.basis, ctl_py.out)
                for s in states]
-    pure = time_each(K.control_step.py_func, py_args, min(calls, 5_000))
+    pure = time_each(K.control_step.py_func, py_args, min(calls, 5_000))  # type: ignore[attr-defined]
 
     alloc = allocations(cfg, 100_000)
     noop_args = (ctl.p, traj, ctl.inputs, ctl.state, ctl.w, ctl.basis, ctl.out)

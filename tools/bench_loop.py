@@ -3,6 +3,7 @@
 
     .venv/bin/python tools/bench_loop.py [--seconds 60] [--bare-seconds 20] [--busy]
                                          [--bus socketcan:vcan0] [--subject A]
+                                         [--cycles numba,ahead-of-time [--rounds 2]]
 
 In one run:
 
@@ -14,6 +15,10 @@ In one run:
 3. with ``--busy``, the same again while a Python thread of this process spins and another
    floods the control socket with status requests: what the GIL and the server cost the
    cycle (nothing, if the cycle never waits for Python).
+
+``--cycles`` runs the daemon once per cycle named (``kneectl run --cycle``: numba's jitted
+cycle, or its ahead-of-time build, kneectl/daemon/aot.py, built first into this tree's cache
+where there is none), ``--rounds`` times, the order flipping every round.
 
 Reported per run: SYNC period error |t_k+1 − t_k − T| (median, p99, p99.9, max), work time
 (SYNC sent → RPDO sent), missed cycles, telemetry drops and RSS. Markdown on stdout.
@@ -63,6 +68,7 @@ from kneectl.config import (  # noqa: E402
     profile_changes,
     replace,
 )
+from kneectl.daemon import aot  # noqa: E402
 from kneectl.daemon.service import Daemon  # noqa: E402
 from kneectl.logs import configure_logging  # noqa: E402
 from kneectl.trials import read_run_of  # noqa: E402
@@ -185,8 +191,24 @@ def flood_socket(path: str, stop: threading.Event, count: list[int]) -> None:
     sock.close()
 
 
+def cycle_choice(cycle: str) -> aot.CycleChoice:
+    """The daemon's cycle for ``cycle`` (numba or ahead-of-time), in this process that has
+    numba: the ahead-of-time build is loaded from its extension all the same."""
+    if cycle == aot.NUMBA:
+        return aot.CycleChoice(aot.NUMBA, "asked for")
+    directory = aot.build_dir()
+    if aot.usable_build(directory)[0] is None:
+        print(f"building the cycle ahead of time into {directory}: "
+              f"{aot.build(directory=directory)}", file=sys.stderr)
+    ext, layout, why_not = aot.usable_build(directory)
+    if ext is None:
+        raise SystemExit(why_not)
+    return aot.CycleChoice(aot.AHEAD_OF_TIME, "asked for", ext, layout)
+
+
 def run_daemon(
-    spec: BusSpec, seconds: float, subject: str, busy: bool, workdir: Path
+    spec: BusSpec, seconds: float, subject: str, busy: bool, workdir: Path,
+    cycle: str = "numba",
 ) -> dict[str, Any]:
     # the machine's stalls would end the run in a fault (etc/kneectl-bench.yaml)
     cfg = load_config(BENCH_PROFILE)
@@ -195,7 +217,8 @@ def run_daemon(
     with log_path.open("w") as log_stream:
         configure_logging(json_lines=True, stream=log_stream)
         daemon = Daemon(
-            cfg, spec, str(workdir / "control.sock"), workdir / "telemetry", workdir / "state"
+            cfg, spec, str(workdir / "control.sock"), workdir / "telemetry", workdir / "state",
+            cycle=cycle_choice(cycle),
         )
         with firmware_sim(spec, subject, workdir / "firmware_sim.log"):
             daemon.start()
@@ -257,6 +280,7 @@ def run_daemon(
     error_us = np.abs(np.diff(sync_s)[consecutive] - period) * 1e6
     return {
         "busy": busy,
+        "cycle": cycle,
         "cycles": len(window),
         "elapsed_s": elapsed,
         "sync_error_us": stats_us(error_us),
@@ -472,7 +496,14 @@ def main() -> int:
     parser.add_argument("--subject", default="A")
     parser.add_argument("--before", type=Path, help="another checkout to compare with, in one run")
     parser.add_argument("--rounds", type=int, default=3, help="with --before: runs of each")
+    parser.add_argument(
+        "--cycles", default="numba",
+        help="comma-separated: numba, ahead-of-time (default: numba)",
+    )  # fmt: skip
     args = parser.parse_args()
+    cycles = args.cycles.split(",")
+    if any(c not in (aot.NUMBA, aot.AHEAD_OF_TIME) for c in cycles):
+        parser.error(f"--cycles {args.cycles}: each one of numba, ahead-of-time")
     cfg = load_config()
     pid = os.getpid() & 0xFFFF
     spec = (
@@ -489,9 +520,14 @@ def main() -> int:
         return compare(args.before, args, spec)
     with tempfile.TemporaryDirectory() as tmp:
         bare = run_bare(bare_spec, cfg.loop.period_s, args.bare_seconds)
-        runs = [run_daemon(spec, args.seconds, args.subject, False, Path(tmp))]
-        if args.busy:
-            runs.append(run_daemon(spec, args.seconds, args.subject, True, Path(tmp)))
+        runs = []
+        for r in range(args.rounds if len(cycles) > 1 else 1):
+            for cycle in cycles if r % 2 == 0 else cycles[::-1]:
+                runs.append(run_daemon(spec, args.seconds, args.subject, False, Path(tmp), cycle))
+                if args.busy:
+                    runs.append(
+                        run_daemon(spec, args.seconds, args.subject, True, Path(tmp), cycle)
+                    )
 
     print(
         f"## Control loop at {1 / cfg.loop.period_s:g} Hz against firmware_sim "
@@ -505,8 +541,12 @@ def main() -> int:
     print(f"Command: `.venv/bin/python {command}`\n")
     print("SYNC period error |t_k+1 − t_k − T|, µs:\n")
     rows = [(f"bare reference loop ({bare['cycles']} cycles)", bare["sync_error_us"])]
+    def named(run: dict[str, Any], label: str) -> str:
+        return label if len(cycles) == 1 else f"{label} [{run['cycle']}]"
+
     for run in runs:
-        label = "daemon" + (", busy Python thread + socket flood" if run["busy"] else "")
+        busy = ", busy Python thread + socket flood" if run["busy"] else ""
+        label = named(run, "daemon" + busy)
         rows.append((f"{label} ({run['cycles']} cycles)", run["sync_error_us"]))
     print(table(rows))
     print(
@@ -515,7 +555,7 @@ def main() -> int:
     )
     rows = []
     for r in runs:
-        label = "daemon" + (", busy" if r["busy"] else "")
+        label = named(r, "daemon" + (", busy" if r["busy"] else ""))
         rows += [
             (f"{label}: SYNC → RPDO (work time)", r["work_us"]),
             (f"{label}: SYNC → last TPDO in (the drive's and sensor's answer)", r["rx_us"]),
@@ -525,8 +565,9 @@ def main() -> int:
     print()
     for run in runs:
         ratio = run["sync_error_us"]["p99"] / bare["sync_error_us"]["p99"]
+        label = named(run, "daemon" + (" (busy)" if run["busy"] else ""))
         print(
-            f"- daemon{' (busy)' if run['busy'] else ''}: SYNC p99 error {ratio:.2f}× the "
+            f"- {label}: SYNC p99 error {ratio:.2f}× the "
             f"bare loop's; missed cycles {run['missed_cycles']}; cycles with a PDO missing "
             f"{run['pdo_missing_cycles']}; telemetry drops {run['telemetry_drops']}; RSS "
             f"{run['rss_mb'][0]:.1f} → {run['rss_mb'][1]:.1f} MB; state at the end "

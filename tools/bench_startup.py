@@ -2,6 +2,7 @@
 """Start-up to READY and memory of the daemon as its own process, against firmware_sim.
 
     .venv/bin/python tools/bench_startup.py [--runs 5] [--python PY] [--baseline PY]
+                                            [--cycles numba,ahead-of-time]
                                             [--bus socketcan:vcan0]
 
 ``kneectl run`` is started the way systemd starts it: a process of its own, JSON logs, and a
@@ -14,7 +15,11 @@ the time to exit 0.
 
 ``--python`` runs another checkout's daemon (its venv's python, with that checkout as the
 working directory); ``--baseline`` a second one whose runs alternate with the first's, for a
-comparison in one run on a machine whose load comes and goes. The config is
+comparison in one run on a machine whose load comes and goes. ``--cycles`` runs each
+interpreter's daemon with each ``kneectl run --cycle`` named (default: ``auto``, no option
+given, as a checkout from before the option runs), alternating too; before the first run
+of ``ahead-of-time``, ``python -m kneectl.daemon.aot build`` builds the cycle into that
+interpreter's cache (its time is reported), as tools/install does. The config is
 etc/kneectl.yaml with the bench profile's tolerances (etc/kneectl-bench.yaml: this machine's
 stalls), on a fresh udp_multicast group unless ``--bus`` says otherwise; each run has a state
 directory of its own (no fault latched by another run, or by another daemon on the machine, in
@@ -55,7 +60,20 @@ from kneectl.bus.spec import open_bus, parse_bus  # noqa: E402
 from kneectl.config import BENCH_PROFILE, default_config_path, edited_yaml, profile_changes  # noqa: E402
 
 READY_TIMEOUT_S = 120.0
+LOADED = "control cycle loaded (ahead-of-time build)"
 SIM_BOOT_TIMEOUT_S = 120.0
+
+
+@dataclass(frozen=True)
+class Variant:
+    python: str
+    cycle: str  # kneectl run --cycle (auto: the option not given)
+    cache: Path
+
+    @property
+    def command(self) -> str:
+        option = "" if self.cycle == "auto" else f" --cycle {self.cycle}"
+        return f"{self.python} -m kneectl run{option}"
 
 
 @dataclass
@@ -142,24 +160,37 @@ def logged_times(log: Path, t0_wall: float) -> dict[str, float]:
     return out
 
 
-def one_run(
-    python: str, cwd: Path, config: Path, bus: str, cache: Path, work: Path, label: str
-) -> Run:
+def daemon_env(cache: Path) -> dict[str, str]:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONDONTWRITEBYTECODE": "1"}
+    for name in ("WATCHDOG_USEC", "KNEECTL_CYCLE_DIR"):
+        env.pop(name, None)
+    return env
+
+
+def build_cycle(variant: Variant, config: Path) -> float:
+    """`python -m kneectl.daemon.aot build` into the variant's cache; seconds it took."""
+    t0 = time.monotonic()
+    subprocess.run(
+        [variant.python, "-m", "kneectl.daemon.aot", "build", "--config", str(config)],
+        check=True, cwd=checkout_of(variant.python), env=daemon_env(variant.cache),
+        stdout=subprocess.DEVNULL,
+    )
+    return time.monotonic() - t0
+
+
+def one_run(variant: Variant, config: Path, bus: str, work: Path, label: str) -> Run:
     notify_path = work / f"notify-{label}"
     log = work / f"daemon-{label}.log"
-    env = {
-        **os.environ,
-        "NOTIFY_SOCKET": str(notify_path),
-        "NUMBA_CACHE_DIR": str(cache),
-        "PYTHONDONTWRITEBYTECODE": "1",
-    }
-    env.pop("WATCHDOG_USEC", None)
+    python, cwd, cache = variant.python, checkout_of(variant.python), variant.cache
+    env = {**daemon_env(cache), "NOTIFY_SOCKET": str(notify_path)}
     cmd = [
         python, "-m", "kneectl", "run", "--config", str(config), "--bus", bus,
         "--socket", str(work / f"control-{label}.sock"),
         "--telemetry-dir", str(work / "telemetry"), "--log-format", "json",
         "--state-dir", str(work / f"state-{label}"),
     ]  # fmt: skip
+    if variant.cycle != "auto":
+        cmd += ["--cycle", variant.cycle]
     cold = not any(cache.rglob("*.nbi")) if cache.exists() else True
     with notify_socket(notify_path) as sock, log.open("wb") as out:
         t0_wall = time.time()
@@ -234,14 +265,15 @@ def mb(kb: int) -> str:
     return f"{kb / 1024:.1f}"
 
 
-def report(runs: list[Run], cache_kb: int, python: str) -> str:
+def report(runs: list[Run], cache_kb: int, variant: Variant, build_s: float | None) -> str:
     load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    built = "" if build_s is None else f" The ahead-of-time build, before run 1: {build_s:.1f} s."
     out = [
-        f"Daemon `{python} -m kneectl run`; machine {platform.node()}, {os.cpu_count()} CPUs, "
+        f"Daemon `{variant.command}`; machine {platform.node()}, {os.cpu_count()} CPUs, "
         f"load average {load} at the end; numba cache after the first run "
-        f"{cache_kb / 1024:.1f} MB.",
+        f"{cache_kb / 1024:.1f} MB.{built}",
         "",
-        "| run | cache | READY s | imports done s | cycle compiled s | RSS MB | locked MB "
+        "| run | cache | READY s | imports done s | cycle compiled/loaded s | RSS MB | locked MB "
         "| anonymous MB | file MB | SIGTERM → exit s | exit |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -254,7 +286,7 @@ def report(runs: list[Run], cache_kb: int, python: str) -> str:
             r.cache,
             f"{r.ready_s:.3f}",
             f"{r.logged_s.get('starting', nan):.3f}",
-            f"{r.logged_s.get('control cycle compiled', nan):.3f}",
+            f"{r.logged_s.get('control cycle compiled', r.logged_s.get(LOADED, nan)):.3f}",
             mb(st.get("VmRSS", 0)),
             mb(locked),
             mb(st.get("RssAnon", 0)),
@@ -299,35 +331,48 @@ def main() -> int:
     )
     parser.add_argument("--bus", help="INTERFACE:CHANNEL (default: a fresh udp_multicast group)")
     parser.add_argument("--keep", type=Path, help="keep the logs and the caches here")
+    parser.add_argument(
+        "--cycles", default="auto",
+        help="comma-separated `kneectl run --cycle` values per interpreter (default: auto)",
+    )  # fmt: skip
     args = parser.parse_args()
+    cycles = args.cycles.split(",")
+    if any(c not in ("auto", "numba", "ahead-of-time") for c in cycles):
+        parser.error(f"--cycles {args.cycles}: each one of auto, numba, ahead-of-time")
     # a venv's python: made absolute, not resolved (that would leave the venv)
     pythons = [str(Path(p).absolute()) for p in (args.python, args.baseline) if p]
     pid = os.getpid() & 0xFFFF
     bus = args.bus or f"udp_multicast:239.204.{pid >> 8}.{pid & 0xFF}"
-    runs: dict[str, list[Run]] = {p: [] for p in pythons}
-    cache_kb: dict[str, int] = {}
     with tempfile.TemporaryDirectory(prefix="bench-startup-") as tmp:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
+        # one numba cache per interpreter, shared by its cycles (the build goes into it)
+        variants = [
+            Variant(python, cycle, work / f"numba-cache-{j}")
+            for j, python in enumerate(pythons)
+            for cycle in cycles
+        ]
+        runs: dict[Variant, list[Run]] = {v: [] for v in variants}
+        cache_kb: dict[Variant, int] = {}
+        build_s: dict[Variant, float] = {}
         config = work / "kneectl.yaml"
         config.write_text(edited_yaml(default_config_path(), profile_changes(BENCH_PROFILE)))
+        for cache in {v.cache for v in variants}:
+            shutil.rmtree(cache, ignore_errors=True)
         sim_python = pythons[-1]
         with firmware_sim(sim_python, checkout_of(sim_python), config, bus, work / "sim.log"):
             for i in range(args.runs):
-                for j, python in enumerate(pythons):
-                    cache = work / f"numba-cache-{j}"
-                    if i == 0:
-                        shutil.rmtree(cache, ignore_errors=True)
+                for j, variant in enumerate(variants):
+                    if variant.cycle == "ahead-of-time" and variant not in build_s:
+                        build_s[variant] = build_cycle(variant, config)
                     label = f"{j}-{i + 1}"
-                    runs[python].append(
-                        one_run(python, checkout_of(python), config, bus, cache, work, label)
-                    )
+                    runs[variant].append(one_run(variant, config, bus, work, label))
                     if i == 0:
-                        cache_kb[python] = dir_kb(cache)
+                        cache_kb[variant] = dir_kb(variant.cache)
     command = " ".join(["tools/bench_startup.py", *sys.argv[1:]])
     print(f"Command: `{Path(sys.executable).name} {command}`\n")
-    for python in pythons:
-        print(report(runs[python], cache_kb[python], python) + "\n")
+    for variant in variants:
+        print(report(runs[variant], cache_kb[variant], variant, build_s.get(variant)) + "\n")
     return 0 if all(r.exit_code == 0 for rs in runs.values() for r in rs) else 1
 
 

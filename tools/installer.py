@@ -24,7 +24,13 @@ wheel, so that the machine needs no network). What it does, and prints as it goe
 - the numba cache warmed for this CPU in the unit's cache directory
   (/var/cache/kneectl/numba), as the service's user, so that the first start loads the cycle
   instead of compiling it (not with --root: the cache is for the CPU and the paths it was
-  compiled on).
+  compiled on);
+- the cycle built ahead of time into that cache (``python -m kneectl.daemon.aot build``,
+  as the service's user), so that the daemon runs it without importing numba and starts in
+  about half the time. The build needs a C compiler on this machine and setuptools, which
+  is installed from requirements/build.lock for the build only, not into the venv. Without
+  a C compiler it is skipped, said so, and the daemon runs numba's cycle (kneectl run
+  --cycle auto).
 
 ``--root DIR`` installs into a staging root (tests, image builds): the same tree under DIR,
 the venv's scripts naming their real paths, the user created when DIR has an /etc/passwd
@@ -395,6 +401,43 @@ def warm_cache(at: Layout, release: Path) -> None:
     say(proc.stdout.strip())
 
 
+def c_compiler() -> str | None:
+    """The C compiler the ahead-of-time build would link with (numba.pycc: setuptools')."""
+    import sysconfig
+
+    named = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    return shutil.which(named) or shutil.which("cc")
+
+
+def build_cycle(at: Layout, release: Path, wheels: Path | None) -> None:
+    """The cycle built ahead of time into the numba cache, as the service's user."""
+    compiler = c_compiler()
+    if compiler is None:
+        say("no C compiler here: the cycle is not built ahead of time, the daemon runs "
+            "numba's (start-up ~0.9 s instead of ~0.5 s, docs/deployment.md)")
+        return
+    lock = ROOT / "requirements" / "build.lock"
+    with tempfile.TemporaryDirectory(prefix="kneectl-pycc-") as tmp:
+        tools = Path(tmp) / "site"
+        source = ["--no-index", "--find-links", str(wheels)] if wheels else []
+        run([release / "bin" / "python", "-m", "pip", "install", "--quiet", "--no-compile",
+             "--require-hashes", "--target", tools, *source, "-r", lock])
+        for path in (Path(tmp), *Path(tmp).rglob("*")):  # readable by the service's user
+            path.chmod(0o755 if path.is_dir() else 0o644)
+        say(f"building the cycle ahead of time in {NUMBA_CACHE} as {USER} ({compiler}, "
+            f"setuptools from {lock.relative_to(ROOT)} for the build only)")
+        proc = subprocess.run(
+            ["runuser", "-u", USER, "--", "env", f"NUMBA_CACHE_DIR={NUMBA_CACHE}",
+             f"PYTHONPATH={tools}", "PYTHONDONTWRITEBYTECODE=1",
+             str(release / "bin" / "python"), "-m", "kneectl.daemon.aot", "build",
+             "--config", str(CONFIG)],
+            capture_output=True, text=True, cwd="/",
+        )  # fmt: skip
+    if proc.returncode != 0:
+        raise InstallError(f"the ahead-of-time build failed:\n{proc.stdout}{proc.stderr}")
+    say(f"the cycle built ahead of time: {proc.stdout.strip()}")
+
+
 def install(at: Layout, wheel: Path | None, wheels: Path | None, warm: bool) -> None:
     lock = ROOT / "requirements" / "runtime.lock"
     with tempfile.TemporaryDirectory(prefix="kneectl-install-") as tmp:
@@ -429,6 +472,7 @@ def install(at: Layout, wheel: Path | None, wheels: Path | None, warm: bool) -> 
     say(f"enabled {' and '.join(units)} (started at the next boot)")
     if warm and at.live:
         warm_cache(at, release)
+        build_cycle(at, release, wheels)
     elif warm:
         say("numba cache not warmed under --root: the first start compiles the cycle")
     say("done. Next: members of the group kneectl may use `kneectl status` etc.")

@@ -5,7 +5,7 @@ The (mask, value) pairs are those of BRIEF §3 (CiA 402 / IEC 61800-7-201).
 
 from __future__ import annotations
 
-from numba import njit
+from kneectl.jit import njit
 
 __all__ = ["STATE_NAMES", "decode_state"]
 

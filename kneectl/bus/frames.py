@@ -22,7 +22,8 @@ layout table (kneectl/bus/layout.py) gives.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from kneectl.jit import njit
 
 __all__ = [
     "FRAME_SIZE",

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit, types
 
 from kneectl.bus.frames import (
     UDP_MAX_DATAGRAM,
@@ -30,6 +29,7 @@ from kneectl.bus.frames import (
     WIRE_UDP_MULTICAST,
 )
 from kneectl.bus.spec import IP_MULTICAST_ALL, IPV6_MULTICAST_ALL, BusSpec, keep_on_loopback
+from kneectl.jit import NUMBA, njit, numba_only, numba_types
 
 __all__ = ["BusSocket", "monotonic_ns", "open_bus_socket"]
 
@@ -38,12 +38,27 @@ _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True
 # libc functions the cycle calls, declared by symbol (resolved when the code is linked into
 # this process, which has libc loaded): unlike ctypes pointers, these let numba cache the
 # compiled cycle, so the daemon starts in a fraction of a second after the first run.
-_i32, _u32, _intp, _uintp, _vp = types.int32, types.uint32, types.intp, types.uintp, types.voidptr
-c_clock_gettime: Any = types.ExternalFunction("clock_gettime", _i32(_i32, _vp))
-c_clock_nanosleep: Any = types.ExternalFunction("clock_nanosleep", _i32(_i32, _i32, _vp, _vp))
-c_sendto: Any = types.ExternalFunction("sendto", _intp(_i32, _vp, _uintp, _i32, _vp, _u32))
-c_recv: Any = types.ExternalFunction("recv", _intp(_i32, _vp, _uintp, _i32))
-c_ppoll: Any = types.ExternalFunction("ppoll", _i32(_vp, types.uint64, _vp, _vp))
+# Without numba (kneectl/jit.py) the cycle runs from its ahead-of-time build, and these are
+# stand-ins that refuse a call from Python.
+c_clock_gettime: Any
+c_clock_nanosleep: Any
+c_sendto: Any
+c_recv: Any
+c_ppoll: Any
+if NUMBA:
+    _t = numba_types()
+    _i32, _u32, _intp, _uintp, _vp = _t.int32, _t.uint32, _t.intp, _t.uintp, _t.voidptr
+    c_clock_gettime = _t.ExternalFunction("clock_gettime", _i32(_i32, _vp))
+    c_clock_nanosleep = _t.ExternalFunction("clock_nanosleep", _i32(_i32, _i32, _vp, _vp))
+    c_sendto = _t.ExternalFunction("sendto", _intp(_i32, _vp, _uintp, _i32, _vp, _u32))
+    c_recv = _t.ExternalFunction("recv", _intp(_i32, _vp, _uintp, _i32))
+    c_ppoll = _t.ExternalFunction("ppoll", _i32(_vp, _t.uint64, _vp, _vp))
+else:
+    c_clock_gettime = numba_only("clock_gettime")
+    c_clock_nanosleep = numba_only("clock_nanosleep")
+    c_sendto = numba_only("sendto")
+    c_recv = numba_only("recv")
+    c_ppoll = numba_only("ppoll")
 
 c_prctl = _libc.prctl
 c_prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]

@@ -42,11 +42,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from kneectl.config import Config
 from kneectl.control.model import nominal_model
 from kneectl.control.trajectory import evaluate
+from kneectl.jit import njit
 
 __all__ = ["RBF_WINDOW", "ControllerArrays", "control_step", "reset_controller"]
 

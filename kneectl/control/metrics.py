@@ -20,7 +20,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from kneectl.jit import njit
 
 __all__ = ["HF_CUTOFF_HZ", "high_pass", "rms", "torque_hf_rms_nm"]
 

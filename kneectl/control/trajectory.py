@@ -22,10 +22,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from kneectl.config import GaitConfig
 from kneectl.control.normative_gait import KNEE_FLEXION_DEG
+from kneectl.jit import njit
 
 __all__ = [
     "GAIT",

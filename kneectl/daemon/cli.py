@@ -98,6 +98,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     # (docs/deployment.md). Daemon.start freezes them and turns it back on before the cycle
     # starts.
     gc.disable()
+    from kneectl.daemon import aot
+
+    try:  # first: the ahead-of-time cycle keeps numba out of this process (kneectl/jit.py)
+        cycle = aot.choose(args.cycle)
+    except aot.CycleChoiceError as exc:
+        print(f"kneectl run: {exc}", file=sys.stderr)
+        return 2
     from kneectl.bus.spec import BusSpecError
     from kneectl.config import load_config
     from kneectl.daemon.service import Daemon, StartupError, configured
@@ -120,7 +127,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         except BusLogError as exc:
             print(f"kneectl run: {exc}", file=sys.stderr)
             return 2
-    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir, args.bus_log)
+    daemon = Daemon(cfg, spec, socket_path, telemetry_dir, state_dir, args.bus_log, cycle)
     try:
         daemon.start()
     except StartupError as exc:
@@ -358,6 +365,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         choices=("auto", "json", "text"),
         default="auto",
         help="auto: JSON lines unless stdout is a terminal",
+    )
+    p.add_argument(
+        "--cycle",
+        choices=("auto", "numba", "ahead-of-time"),
+        default="auto",
+        help="the cycle's code: its ahead-of-time build where there is one for this tree "
+        "(python -m kneectl.daemon.aot build), else numba's (auto); or either alone",
     )
     p.set_defaults(func=_cmd_run)
 

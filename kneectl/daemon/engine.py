@@ -11,10 +11,10 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numba
 import numpy as np
 
 from kneectl.bus import native
@@ -47,6 +47,7 @@ from kneectl.daemon.layout import (
 )
 from kneectl.daemon.loop import run_loop
 from kneectl.daemon.safety import Check
+from kneectl.jit import typeof
 
 __all__ = [
     "CommandResult",
@@ -208,11 +209,15 @@ class CommandResult:
 
 
 class ControlLoop:
-    """The cycle's arrays and thread. One instance per run of the daemon."""
+    """The cycle's arrays and thread. One instance per run of the daemon.
+
+    The cycle is ``kneectl.daemon.loop.run_loop``: jitted by numba (:meth:`compile`), or its
+    ahead-of-time build (kneectl/daemon/aot.py) handed to :meth:`use_cycle`."""
 
     def __init__(self, cfg: Config, sock: native.BusSocket) -> None:
         self.cfg = cfg
         self.sock = sock
+        self._run_loop: Callable[..., int] = run_loop
         self.params = loop_parameters(cfg, sock.wire, sock.fd, sock.addr_len)
         self.controller = controller_arrays(cfg)
         self.records = cycle_records()
@@ -241,10 +246,16 @@ class ControlLoop:
     def _args(self) -> tuple[Any, ...]:
         return (self.params, self.io, self.records, self.controller, self.shared)
 
+    def use_cycle(self, cycle: Callable[..., int]) -> None:
+        """Run ``cycle`` (the ahead-of-time build of run_loop, for these arrays) instead of
+        the jitted run_loop."""
+        self._run_loop = cycle
+
     def compile(self) -> float:
-        """Compile the cycle for these arrays without running it; seconds it took."""
+        """Compile the cycle for these arrays without running it (numba: from its cache when
+        it is there); seconds it took."""
         t0 = time.perf_counter()
-        run_loop.compile(tuple(numba.typeof(a) for a in self._args()))  # type: ignore[no-untyped-call]
+        run_loop.compile(tuple(typeof(a) for a in self._args()))  # type: ignore[attr-defined]
         return time.perf_counter() - t0
 
     # --- the thread ---------------------------------------------------------------------------
@@ -267,7 +278,7 @@ class ControlLoop:
             )
         ready.set()
         try:
-            self.cycles_run = int(run_loop(*self._args()))
+            self.cycles_run = int(self._run_loop(*self._args()))
         except BaseException as exc:  # pragma: no cover - the jitted loop does not raise
             self.exit_error = exc
 

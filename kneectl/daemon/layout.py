@@ -43,12 +43,10 @@ from enum import IntEnum
 from typing import Any, NamedTuple, cast
 
 import numpy as np
-from llvmlite import ir  # type: ignore[import-untyped]
-from numba import typeof, types
-from numba.extending import intrinsic
 
 from kneectl.bus.cia402 import STATE_NAMES as DRIVE_STATE_NAMES
 from kneectl.bus.nmt import state_name as nmt_state_name
+from kneectl.jit import intrinsic, numba_types, typeof
 
 I8 = np.int64
 F8 = np.float64
@@ -501,9 +499,14 @@ def telemetry_ring(rows: int) -> Ring:
 
 
 # numba's types of an event ring and of the check rows, for the explicit signatures of the
-# two functions called with many mixes of argument types (stages.push_event, safety._put)
-EVENTS_TYPE = typeof(events_ring(1))  # type: ignore[no-untyped-call]
-CHECK_ROWS_TYPE = typeof(np.zeros(1, CHECK_ROW))  # type: ignore[no-untyped-call]
+# two functions called with many mixes of argument types (stages.push_event, safety._put);
+# only where numba is (kneectl/jit.py)
+def events_type() -> Any:
+    return typeof(events_ring(1))
+
+
+def check_rows_type() -> Any:
+    return typeof(np.zeros(1, CHECK_ROW))
 
 
 class Shared(NamedTuple):
@@ -554,11 +557,13 @@ class Controller(NamedTuple):
 
 @intrinsic
 def _compiler_barrier(typingctx: Any) -> Any:  # pragma: no cover - compiled into the cycle
+    from llvmlite import ir  # type: ignore[import-untyped]
+
     def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
         builder.asm(ir.FunctionType(ir.VoidType(), []), "", "~{memory}", [], side_effect=True)
         return context.get_dummy_value()
 
-    return types.void(), codegen
+    return numba_types().void(), codegen
 
 
 # No memory access moves across this point at compile time (an empty asm with a memory

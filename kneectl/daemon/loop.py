@@ -21,7 +21,6 @@ in kneectl/daemon/layout.py, the daemon's states in docs/daemon.md.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from kneectl.bus import cia402, layout
 from kneectl.bus.frames import DECODED, decode_frame, encode_frame, write_field
@@ -38,6 +37,7 @@ from kneectl.daemon.layout import (
     Shared,
     State,
 )
+from kneectl.jit import njit
 
 __all__ = ["run_loop"]
 

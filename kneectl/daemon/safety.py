@@ -20,20 +20,20 @@ from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
-from numba import njit, types
 
 from kneectl.bus import cia402
 from kneectl.bus.emcy import describe_error_code
 from kneectl.bus.nmt import NmtState
 from kneectl.daemon.layout import (
-    CHECK_ROWS_TYPE,
     GOT_SENSOR,
     GOT_TPDO1,
     TORQUE_STATES,
     Record,
     State,
+    check_rows_type,
     state_mask,
 )
+from kneectl.jit import njit
 
 __all__ = [
     "CHECKS",
@@ -258,7 +258,6 @@ CHECKED = tuple(s for s in State if s not in (State.FAULT, State.SHUTTING_DOWN))
 # the states that walk the drive through CiA 402 and wait for it to follow (a timeout)
 WALKING = (State.STARTING, State.ENABLING, State.DISABLING, State.RESETTING)
 START_TIMEOUT_FACTOR = 3  # STARTING may take this many state timeouts
-I8, F8 = types.int64, types.float64
 
 # The priority order: when two rows trip in one cycle, the upper one is latched.
 CHECKS = (
@@ -396,7 +395,9 @@ del _row
 
 # one signature for the rows' mix of int and float values: compiled once
 @njit(
-    types.void(CHECK_ROWS_TYPE, I8, types.boolean, F8, F8, I8),
+    signature=lambda t: t.void(
+        check_rows_type(), t.int64, t.boolean, t.float64, t.float64, t.int64
+    ),
     cache=True,
     nogil=True,
 )

@@ -33,6 +33,7 @@ from kneectl.bus.spec import BusSpec, open_bus
 from kneectl.config import Config, DaemonConfig
 from kneectl.control.feasibility import admit_gait
 from kneectl.control.trajectory import gait_cycle_s
+from kneectl.daemon import aot
 from kneectl.daemon.buslog import BusLog
 from kneectl.daemon.engine import ControlLoop
 from kneectl.daemon.layout import (
@@ -114,8 +115,11 @@ class Daemon:
         telemetry_dir: Path,
         state_dir: Path | None = None,
         bus_log: Path | None = None,
+        cycle: aot.CycleChoice | None = None,
     ) -> None:
         self.cfg = cfg
+        # numba's, or the ahead-of-time build `kneectl run` chose before any import
+        self.cycle = cycle or aot.CycleChoice(aot.NUMBA, "the default in this process")
         self.bus_spec = bus
         self.socket_path = socket_path
         self.telemetry_dir = telemetry_dir
@@ -150,6 +154,8 @@ class Daemon:
             bus=str(self.bus_spec),
             socket=self.socket_path,
             period_s=cfg.loop.period_s,
+            cycle=self.cycle.kind,
+            cycle_why=self.cycle.reason,
         )
         self.server = self._open_control_socket()
         self.log.info(
@@ -187,8 +193,7 @@ class Daemon:
             receive = cycle_receive_cob_ids(cfg.bus.drive_node_id, cfg.bus.sensor_node_id)
             sock = native.open_bus_socket(self.bus_spec, receive)
             self.loop = ControlLoop(cfg, sock)
-            compile_s = self.loop.compile()
-            self.log.info("control cycle compiled", seconds=round(compile_s, 3))
+            self._load_cycle(self.loop)
             # the start-up's objects (numba's registries above all; `kneectl run` turned the
             # collector off for the start-up) frozen unscanned and the collector back on:
             # a collection here took 61 ms and found 1345 unreachable objects of 171 000
@@ -230,6 +235,22 @@ class Daemon:
         # running, torque-free (READY), its own pages locked and on the other side of the
         # GIL, and munlock/madvise of pages it never touches do not touch its pages
         native.release_library("libllvmlite.so")
+
+    def _load_cycle(self, loop: ControlLoop) -> None:
+        t0 = time.perf_counter()
+        if self.cycle.kind == aot.AHEAD_OF_TIME:
+            try:
+                loop.use_cycle(aot.load_run_loop(self.cycle, loop._args()))
+            except aot.CycleChoiceError as exc:
+                raise StartupError(str(exc)) from None
+            self.log.info(
+                "control cycle loaded (ahead-of-time build)",
+                path=str(self.cycle.path),
+                seconds=round(time.perf_counter() - t0, 3),
+            )
+            return
+        loop.compile()
+        self.log.info("control cycle compiled", seconds=round(time.perf_counter() - t0, 3))
 
     def _open_state_dir(self) -> dict[str, Any] | None:
         """The state directory opened; the fault the last run left, if any (a torque marker
@@ -635,6 +656,7 @@ class Daemon:
             "uptime_s": round(time.monotonic() - self.started_monotonic, 3),
             "bus": str(self.bus_spec),
             "version": __version__,
+            "cycle_build": self.cycle.kind,
         }
 
     # --- stopping ------------------------------------------------------------------------------

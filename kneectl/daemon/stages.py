@@ -28,7 +28,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit, types
 
 from kneectl.bus import cia402, layout
 from kneectl.bus.frames import (
@@ -69,7 +68,6 @@ from kneectl.control.trajectory import (
 )
 from kneectl.daemon.layout import (
     ALLOWED_MASKS,
-    EVENTS_TYPE,
     GOT_ALL,
     GOT_CONTROL_INPUTS,
     GOT_DRIVE,
@@ -91,9 +89,11 @@ from kneectl.daemon.layout import (
     Shared,
     State,
     compiler_barrier,
+    events_type,
     state_mask,
 )
 from kneectl.daemon.safety import CHECK_FAULTS, check_faults
+from kneectl.jit import njit
 
 __all__ = [
     "control",
@@ -113,12 +113,17 @@ __all__ = [
 ]
 
 MIN_MOTION_S = 0.2  # the shortest jog or approach
-I8, F8 = types.int64, types.float64
 
 
 # one signature (its callers pass ints and floats, enum members and plain ints): compiled
 # once, not once per mix of argument types
-@njit(types.void(EVENTS_TYPE, F8, I8, I8, F8, I8, F8), cache=True, nogil=True)
+@njit(
+    signature=lambda t: t.void(
+        events_type(), t.float64, t.int64, t.int64, t.float64, t.int64, t.float64
+    ),
+    cache=True,
+    nogil=True,
+)
 def push_event(  # pragma: no cover - jitted
     events: Ring, t_s: float, kind: int, a: int, b: float, c: int, d: float
 ) -> None:
