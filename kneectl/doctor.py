@@ -1,14 +1,14 @@
 """``kneectl doctor``: every check short of torque, one pass/fail line each, with what to do.
 
-The machine (real-time limits, locked memory, clock source), the config (loaded and held
-against the envelope, as the daemon does), the CAN interface (on socketcan: up, bit rate,
-error state and counters, send queue; on udp_multicast, the development bus, these do not
-apply and say so), then the nodes with the daemon's own start-up reads and writes
-(kneectl/bus/bringup.py, the mappings from kneectl/bus/layout.py): boot-up after an NMT reset,
-identity, the PDO mappings and settings written and read back, the drive's consumer of the
-master's heartbeat, and each node's heartbeat on the bus. No SYNC is sent and the nodes stay
-pre-operational, so no PDO flows and the drive never leaves SWITCH ON DISABLED. It refuses to
-touch the bus while a daemon answers on the control socket.
+The machine (real-time limits, locked memory, the cycle's build, clock source), the config
+(loaded and held against the envelope, as the daemon does), the CAN interface (on socketcan:
+up, bit rate, error state and counters, send queue; on udp_multicast, the development bus,
+these do not apply and say so), then the nodes with the daemon's own start-up reads and
+writes (kneectl/bus/bringup.py, the mappings from kneectl/bus/layout.py): boot-up after an
+NMT reset, identity, the PDO mappings and settings written and read back, the drive's
+consumer of the master's heartbeat, and each node's heartbeat on the bus. No SYNC is sent
+and the nodes stay pre-operational, so no PDO flows and the drive never leaves SWITCH ON
+DISABLED. It refuses to touch the bus while a daemon answers on the control socket.
 
 Exit status: 0 when every line passes, 1 otherwise; 2 for a config that cannot be loaded.
 Also ``kneectl calibrate zero`` (the sensor's mounting offset; docs/commissioning.md).
@@ -96,6 +96,7 @@ def machine_checks(cfg: Config) -> list[Check]:
             "memlock in /etc/security/limits.d/",
         )
     )
+    out.append(cycle_build_check())
     source = _read("/sys/devices/system/clocksource/clocksource0/current_clocksource")
     available = _read("/sys/devices/system/clocksource/clocksource0/available_clocksource")
     out.append(
@@ -109,6 +110,23 @@ def machine_checks(cfg: Config) -> list[Check]:
         )
     )
     return out
+
+
+def cycle_build_check() -> Check:
+    """Which cycle `kneectl run` (--cycle auto) would run here. Either is the same cycle: not
+    a failure, but numba's starts ~0.35 s slower and maps llvmlite (docs/deployment.md)."""
+    from kneectl.daemon import aot
+
+    directory = aot.build_dir()
+    ext, _layout, why_not = aot.usable_build(directory)
+    if ext is not None:
+        return Check("cycle", True, f"the ahead-of-time build {ext}")
+    return Check(
+        "cycle",
+        True,
+        f"numba's ({why_not}); `python -m kneectl.daemon.aot build` as the service's user "
+        "(tools/install does) makes the ahead-of-time build",
+    )
 
 
 def _rlimit(name: str) -> int:

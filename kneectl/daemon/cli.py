@@ -177,7 +177,11 @@ def _cmd_status(args: argparse.Namespace) -> int:
         return client
     with client:
         if not args.watch:
-            reply = client.request({"cmd": "status"})
+            try:
+                reply = client.request({"cmd": "status"})
+            except DaemonUnavailableError:
+                print("kneectl: the daemon went away before it answered", file=sys.stderr)
+                return EXIT_NO_DAEMON
             if args.json:
                 print(json.dumps(reply["status"]))
             else:

@@ -38,12 +38,19 @@ class Client:
         self._buffer = b""
 
     def request(self, body: dict[str, Any]) -> dict[str, Any]:
-        self.sock.sendall((json.dumps(body) + "\n").encode())
-        while b"\n" not in self._buffer:
-            chunk = self.sock.recv(65536)
-            if not chunk:
-                raise DaemonUnavailableError(f"{self.path}: the daemon closed the connection")
-            self._buffer += chunk
+        """The daemon's reply; DaemonUnavailableError when the daemon closed or reset the
+        connection (it stopped, or is stopping) before it answered."""
+        try:
+            self.sock.sendall((json.dumps(body) + "\n").encode())
+            while b"\n" not in self._buffer:
+                chunk = self.sock.recv(65536)
+                if not chunk:
+                    raise DaemonUnavailableError(f"{self.path}: the daemon closed the connection")
+                self._buffer += chunk
+        except (ConnectionResetError, BrokenPipeError) as exc:
+            raise DaemonUnavailableError(
+                f"{self.path}: the daemon closed the connection ({exc.strerror})"
+            ) from exc
         line, self._buffer = self._buffer.split(b"\n", 1)
         reply: dict[str, Any] = json.loads(line)
         return reply

@@ -1,13 +1,18 @@
 """`kneectl doctor`'s SocketCAN lines from `ip -details -statistics -json link show` (no CAN
-here: the JSON is what iproute2 prints for a can and a vcan interface); the config line."""
+here: the JSON is what iproute2 prints for a can and a vcan interface); the config line;
+which cycle `kneectl run` would run."""
 
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 from typing import Any
 
-from kneectl.doctor import can_link_checks, write_offset
+import pytest
+
+from kneectl.daemon import aot
+from kneectl.doctor import can_link_checks, cycle_build_check, write_offset
 
 CAN0: dict[str, Any] = {
     "ifname": "can0",
@@ -102,3 +107,15 @@ def test_write_offset_keeps_the_lines_comment(tmp_path: Path) -> None:
     target.write_text(text)
     write_offset(target, 2.0)
     assert "  mounting_offset_deg: 2.0000   # measured 2026-01-02\n" in target.read_text()
+
+
+def test_the_cycle_line_names_the_build_or_why_numbas(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv(aot.ENV_DIR, str(tmp_path))
+    none = cycle_build_check()
+    assert none.ok and none.detail.startswith(f"numba's (no ahead-of-time build in {tmp_path})")
+    aot.extension_path(tmp_path).write_bytes(b"")
+    aot.manifest_path(tmp_path).write_text(json.dumps({"runtime": aot._runtime(), "layout": {}}))
+    built = cycle_build_check()
+    assert built.ok and built.detail == f"the ahead-of-time build {aot.extension_path(tmp_path)}"

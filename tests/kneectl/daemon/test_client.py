@@ -1,5 +1,5 @@
 """The client's wait for a starting daemon: connected once it has booted, a clear error
-when it dies first or never comes up."""
+when it dies first or never comes up, or goes away before it answers."""
 
 from __future__ import annotations
 
@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from kneectl.daemon.client import connect_when_up
+from kneectl.cli import main as cli_main
+from kneectl.daemon.cli import EXIT_NO_DAEMON
+from kneectl.daemon.client import Client, DaemonUnavailableError, connect_when_up
 from kneectl.daemon.protocol import reply_ok
 from tests.kneectl.daemon.served import Served
 
@@ -80,3 +82,47 @@ def test_a_daemon_that_exits_first_is_reported_with_its_exit_code_and_log(
         proc.wait()
     with pytest.raises(RuntimeError, match=r"exited with 2(?s:.*)overruns_in_row must be > 0"):
         connect_when_up(str(tmp_path / "control.sock"), proc, 5.0, log_path=log)
+
+
+def resetting_socket(path: Path) -> threading.Thread:
+    """A daemon going away: it accepts one connection and closes it with the request unread,
+    which resets it (the client's recv: ECONNRESET), as a daemon's exit did to a `kneectl
+    status` on 2026-12-24."""
+    import select
+    import socket
+
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    server.bind(str(path))
+    server.listen(1)
+
+    def serve() -> None:
+        conn, _ = server.accept()
+        select.select([conn], [], [], 5.0)  # the request is there, not read
+        conn.close()
+        server.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_connection_reset_before_the_answer_is_the_daemon_gone(tmp_path: Path) -> None:
+    path = tmp_path / "control.sock"
+    thread = resetting_socket(path)
+    with Client(str(path)) as client, pytest.raises(
+        DaemonUnavailableError, match=r"the daemon closed the connection \(Connection reset"
+    ):
+        client.request({"cmd": "status"})
+    thread.join(5.0)
+
+
+def test_status_says_the_daemon_went_away_without_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "control.sock"
+    thread = resetting_socket(path)
+    code = cli_main(["status", "--socket", str(path)])
+    thread.join(5.0)
+    err = capsys.readouterr().err
+    assert code == EXIT_NO_DAEMON
+    assert "the daemon went away before it answered" in err and "Traceback" not in err
