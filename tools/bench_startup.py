@@ -167,14 +167,26 @@ def daemon_env(cache: Path) -> dict[str, str]:
     return env
 
 
-def build_cycle(variant: Variant, config: Path) -> float:
-    """`python -m kneectl.daemon.aot build` into the variant's cache; seconds it took."""
+def build_cycle(variant: Variant, config: Path, work: Path) -> float:
+    """`python -m kneectl.daemon.aot build` into the variant's cache; seconds it took. A
+    release's venv has no setuptools (tools/install removes it): as tools/install does, it
+    comes from requirements/build.lock into a directory of its own, for the build only."""
+    env = daemon_env(variant.cache)
+    has = subprocess.run([variant.python, "-c", "import setuptools"], capture_output=True)
+    if has.returncode != 0:
+        tools = work / "pycc-tools"
+        if not tools.is_dir():
+            subprocess.run(
+                [variant.python, "-m", "pip", "install", "--quiet", "--require-hashes",
+                 "--target", str(tools), "-r", str(ROOT / "requirements" / "build.lock")],
+                check=True,
+            )  # fmt: skip
+        env["PYTHONPATH"] = str(tools)
     t0 = time.monotonic()
     subprocess.run(
         [variant.python, "-m", "kneectl.daemon.aot", "build", "--config", str(config)],
-        check=True, cwd=checkout_of(variant.python), env=daemon_env(variant.cache),
-        stdout=subprocess.DEVNULL,
-    )
+        check=True, cwd=checkout_of(variant.python), env=env, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
     return time.monotonic() - t0
 
 
@@ -364,7 +376,7 @@ def main() -> int:
             for i in range(args.runs):
                 for j, variant in enumerate(variants):
                     if variant.cycle == "ahead-of-time" and variant not in build_s:
-                        build_s[variant] = build_cycle(variant, config)
+                        build_s[variant] = build_cycle(variant, config, work)
                     label = f"{j}-{i + 1}"
                     runs[variant].append(one_run(variant, config, bus, work, label))
                     if i == 0:
