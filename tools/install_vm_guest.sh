@@ -57,6 +57,14 @@ check "unit known to systemd" systemctl cat kneectl.service
 check "enabled at boot" systemctl is-enabled kneectl.service
 check "numba cache warmed" test -n "$(find /var/cache/kneectl/numba -name '*.nbi' -print -quit)"
 du -sk /var/cache/kneectl/numba | awk '{printf "TIME numba_cache_mb %.3f\n", $1/1024}'
+# the cycle built ahead of time where the guest has a C compiler (the base image has none)
+if command -v cc > /dev/null 2>&1; then
+    check "the cycle built ahead of time" \
+        sh -c "find /var/cache/kneectl/numba -path '*/aot/*' -name 'kneectl_cycle*.so' | grep -q ."
+else
+    check "no C compiler: the ahead-of-time build skipped, and said so" \
+        grep -q "no C compiler here" "$out/checks.log"
+fi
 # a therapist who runs the exoskeleton (in the group kneectl) and a user who is not
 check "users therapist (group kneectl) and visitor" sh -c \
     "useradd -M -s /usr/sbin/nologin -G kneectl therapist && useradd -M -s /usr/sbin/nologin visitor"
