@@ -33,6 +33,7 @@ import importlib.util
 import json
 import os
 import shutil
+import subprocess
 import sys
 import sysconfig
 import tempfile
@@ -188,13 +189,35 @@ def load_run_loop(choice: CycleChoice, args: tuple[Any, ...]) -> Callable[..., i
             f"({_first_difference(choice.layout, have)}): rebuild it "
             "(python -m kneectl.daemon.aot build) or run with --cycle numba"
         )
-    spec = importlib.util.spec_from_file_location(MODULE, choice.path)
-    if spec is None or spec.loader is None:  # pragma: no cover - an extension file has both
-        raise CycleChoiceError(f"{choice.path}: not loadable as an extension")
+    try:
+        return _import_run_loop(choice.path)
+    except (ImportError, OSError, AttributeError) as exc:
+        raise CycleChoiceError(
+            f"the ahead-of-time build {choice.path} does not load ({exc}): rebuild it "
+            "(python -m kneectl.daemon.aot build) or run with --cycle numba"
+        ) from None
+
+
+def _import_run_loop(path: Path) -> Callable[..., int]:
+    spec = importlib.util.spec_from_file_location(MODULE, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"{path}: not loadable as an extension")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     run_loop: Callable[..., int] = module.run_loop
     return run_loop
+
+
+# a build is tried in an interpreter of its own, without numba, before it is put in place
+_TRY_IMPORT = """
+import sys
+from kneectl import jit
+jit.without_numba()
+from kneectl.daemon.aot import _import_run_loop
+from pathlib import Path
+_import_run_loop(Path(sys.argv[1]))
+assert "numba" not in sys.modules, "the extension imported numba"
+"""
 
 
 def _first_difference(built: Any, have: Any, where: str = "") -> str:
@@ -275,6 +298,11 @@ def build(config: Path | None = None, directory: Path | None = None) -> dict[str
         with _releasing_gil():
             cc.compile()
         built = Path(scratch) / extension_path(target).name
+        tried = subprocess.run(
+            [sys.executable, "-c", _TRY_IMPORT, str(built)], capture_output=True, text=True
+        )
+        if tried.returncode != 0:
+            raise RuntimeError(f"the build {built.name} does not load:\n{tried.stderr[-2000:]}")
         manifest = {
             "runtime": _runtime(),
             "layout": cycle_layout(args),

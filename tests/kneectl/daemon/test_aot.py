@@ -113,3 +113,14 @@ def test_a_build_for_other_arrays_is_refused_naming_the_first_difference(
     choice = aot.CycleChoice(aot.AHEAD_OF_TIME, "test", ext, built)
     with pytest.raises(aot.CycleChoiceError, match=r"\(records\.measurement: built for"):
         aot.load_run_loop(choice, loop._args())
+
+
+def test_a_build_that_does_not_load_is_refused_not_a_traceback(
+    loop: ControlLoop, tmp_path: Path
+) -> None:
+    fake_build(tmp_path, layout=json.loads(json.dumps(aot.cycle_layout(loop._args()))))
+    ext, built, _ = aot.usable_build(tmp_path)
+    assert ext is not None
+    choice = aot.CycleChoice(aot.AHEAD_OF_TIME, "test", ext, built)
+    with pytest.raises(aot.CycleChoiceError, match=r"does not load .*--cycle numba"):
+        aot.load_run_loop(choice, loop._args())
