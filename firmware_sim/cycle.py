@@ -60,6 +60,7 @@ from firmware_sim.frames import (
     STATE_STOPPED,
 )
 from firmware_sim.layout import (
+    ARRIVED,
     CATCH_UP_FRAMES,
     DRIVE,
     FRAME_WORDS,
@@ -92,7 +93,7 @@ from firmware_sim.physics import advance_leg
 from firmware_sim.wire import due, enqueue, heard, wake_ns
 from kneectl.bus import frames as fr
 from kneectl.bus.layout import HEARTBEAT_BASE, NMT_COB
-from kneectl.bus.native import c_ppoll, now_ns, recv_bytes, send_bytes
+from kneectl.bus.native import c_ppoll, now_ns, received_at_ns, recv_bytes, send_bytes
 
 __all__ = [
     "COMMAND_ENTER_BOOTUP",
@@ -354,7 +355,21 @@ def _route(a: SimArrays, frame: np.ndarray) -> int:  # pragma: no cover - jitted
 
 
 @cyclic
-def _dispatch(a: SimArrays, frame: np.ndarray, now_ns: int) -> None:  # pragma: no cover - jitted
+def _arrived(a: SimArrays, now_ns: int) -> int:  # pragma: no cover - jitted
+    """When the frame just read reached the socket: the kernel's receive time where the
+    socket has them, else ``now_ns``. What the wire model counts a heard frame from: frames
+    read in one go after a stall came one by one, and counting each from the moment of the
+    read stacked their bit times behind it (1.05 ms for 7 SYNC-RPDO pairs, test_wire.py)."""
+    c = a.cycle[0]
+    if c.receive_times == 0:
+        return now_ns
+    return received_at_ns(c.fd, a.scratch, now_ns)
+
+
+@cyclic
+def _dispatch(
+    a: SimArrays, frame: np.ndarray, now_ns: int, arrived_ns: int
+) -> None:  # pragma: no cover - jitted
     flags = frame[fr.F_FLAGS]
     if flags & fr.FLAG_ERROR:
         return  # python-can's error frames are no frames on the wire
@@ -362,7 +377,7 @@ def _dispatch(a: SimArrays, frame: np.ndarray, now_ns: int) -> None:  # pragma: 
     route = _route(a, frame)
     if route & ROUTE_OWN:
         return  # our own frame back (udp_multicast): it had its wire time when sent
-    heard(a.cycle, now_ns, dlc, (flags & fr.FLAG_EXTENDED) != 0)
+    heard(a.cycle, arrived_ns, dlc, (flags & fr.FLAG_EXTENDED) != 0)
     if route == 0:
         return
     cob = int(frame[fr.F_ID])
@@ -384,13 +399,14 @@ def _is_sync(a: SimArrays, frame: np.ndarray) -> bool:  # pragma: no cover - jit
 
 
 @cyclic
-def _catch_up(a: SimArrays, first_ns: int) -> None:  # pragma: no cover - jitted
+def _catch_up(a: SimArrays, first_ns: int, first_arrived_ns: int) -> None:  # pragma: no cover
     """``a.frame`` is a SYNC: read what is queued behind it without waiting, answer only the
     newest SYNC of them, handle every other frame in order."""
     c = a.cycle[0]
     batch = a.batch
     for i in range(FRAME_WORDS):
         batch[0, i] = a.frame[i]
+    batch[0, ARRIVED] = first_arrived_ns
     count = 1
     newest = 0
     while count < CATCH_UP_FRAMES:
@@ -402,6 +418,7 @@ def _catch_up(a: SimArrays, first_ns: int) -> None:  # pragma: no cover - jitted
             c.receive_errors += 1
             continue
         c.frames_in += 1
+        batch[count, ARRIVED] = _arrived(a, _clock(a))
         if _is_sync(a, row):
             newest = count
         count += 1
@@ -409,11 +426,12 @@ def _catch_up(a: SimArrays, first_ns: int) -> None:  # pragma: no cover - jitted
     for i in range(count):
         row = batch[i, :FRAME_WORDS]
         now = first_ns if i == 0 else _clock(a)
+        arrived = min(int(batch[i, ARRIVED]), now)
         if i < newest and _is_sync(a, row):
             skipped += 1
-            heard(a.cycle, now, int(row[fr.F_DLC]), False)
+            heard(a.cycle, arrived, int(row[fr.F_DLC]), False)
         else:
-            _dispatch(a, row, now)
+            _dispatch(a, row, now, arrived)
     c.stale_syncs += skipped
     stalls.stale(a, skipped, first_ns)
 
@@ -431,10 +449,11 @@ def _receive(a: SimArrays) -> None:  # pragma: no cover - jitted
             c.receive_errors += 1  # e.g. a datagram on the port that is no frame
             continue
         c.frames_in += 1
+        arrived = _arrived(a, now)
         if _is_sync(a, a.frame):
-            _catch_up(a, now)
+            _catch_up(a, now, arrived)
         else:
-            _dispatch(a, a.frame, now)
+            _dispatch(a, a.frame, now, arrived)
 
 
 # --- timers ---------------------------------------------------------------------------------

@@ -273,6 +273,7 @@ CYCLE_DT = np.dtype(
         ("queue_drops", np.int64),  # tx queue full
         # the wire model (firmware_sim/wire.py)
         ("wire_model", np.int64),
+        ("receive_times", np.int64),  # 1: the socket stamps frames (native.received_at_ns)
         ("bitrate", np.int64),
         ("bus_free_ns", np.int64),
         ("bus_busy_ns", np.int64),  # frame time accumulated, heard and sent
@@ -364,7 +365,8 @@ class SimArrays(NamedTuple):
     send_addr: np.ndarray  # uint8 sockaddr of the bus (empty for SocketCAN)
     pollfds: np.ndarray  # uint8 (16,): struct pollfd of the socket and wake_fd
     frame: np.ndarray  # int64 (FRAME_SIZE,): kneectl.bus.frames' decoded frame
-    batch: np.ndarray  # int64 (CATCH_UP_FRAMES, FRAME_SIZE + 1): frames read behind a SYNC
+    batch: np.ndarray  # int64 (CATCH_UP_FRAMES, FRAME_SIZE + 1): frames read behind a SYNC,
+    # each with its arrival (column ARRIVED)
     scratch: np.ndarray  # int64 (SCRATCH_SIZE,): timespec and small buffers (SCRATCH_*)
 
 
@@ -374,6 +376,7 @@ SCRATCH_CONSUMERS = 4  # MAX_CONSUMERS words
 SCRATCH_SIZE = SCRATCH_CONSUMERS + MAX_CONSUMERS
 CATCH_UP_FRAMES = 256  # most frames read behind a SYNC at once (udp's queue holds ~256)
 FRAME_WORDS = 11  # kneectl.bus.frames.FRAME_SIZE
+ARRIVED = FRAME_WORDS  # batch column: when the frame reached the socket, ns
 
 
 def new_arrays(io_bytes: int) -> SimArrays:

@@ -262,6 +262,7 @@ class Simulator:
         c["fd"] = sock.fd
         c["wire"] = sock.wire
         c["addr_len"] = sock.addr_len
+        c["receive_times"] = int(native.enable_receive_times(sock.sock))
         a.send_addr[: sock.addr_len] = sock.addr
         a.pollfds[:] = np.frombuffer(
             struct.pack("=ihhihh", sock.fd, POLLIN, 0, self.link.wake_fd, POLLIN, 0), np.uint8

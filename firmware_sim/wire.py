@@ -21,7 +21,9 @@ through this model (on by default; ``firmware-sim --no-wire-time`` turns it off)
   bursts of late answers of issue 12; docs/firmware_sim.md has the before/after). Where the
   transport is faster than the wire (vcan, a few µs), a frame heard on an idle bus is taken
   to have started up to its bit time before it was sent: the model is optimistic by at most
-  that, on received frames only;
+  that, on received frames only. "Arrived" is the kernel's receive time of the frame where
+  the socket has one (firmware_sim/cycle.py ``_arrived``), so frames read in one go after
+  a stall count from when each came, not one after the other from the read;
 * frames waiting to be sent arbitrate as on CAN: when the bus becomes free, the lowest
   COB-ID among those ready goes next (equal COB-IDs in the order queued), and once it has
   started nothing pre-empts it. It is handed to the socket when its last bit would have

@@ -45,6 +45,7 @@ c_clock_nanosleep: Any
 c_sendto: Any
 c_recv: Any
 c_ppoll: Any
+c_ioctl: Any
 if NUMBA:
     _t = numba_types()
     _i32, _u32, _intp, _uintp, _vp = _t.int32, _t.uint32, _t.intp, _t.uintp, _t.voidptr
@@ -53,12 +54,14 @@ if NUMBA:
     c_sendto = _t.ExternalFunction("sendto", _intp(_i32, _vp, _uintp, _i32, _vp, _u32))
     c_recv = _t.ExternalFunction("recv", _intp(_i32, _vp, _uintp, _i32))
     c_ppoll = _t.ExternalFunction("ppoll", _i32(_vp, _t.uint64, _vp, _vp))
+    c_ioctl = _t.ExternalFunction("ioctl", _i32(_i32, _t.uint64, _vp))
 else:
     c_clock_gettime = numba_only("clock_gettime")
     c_clock_nanosleep = numba_only("clock_nanosleep")
     c_sendto = numba_only("sendto")
     c_recv = numba_only("recv")
     c_ppoll = numba_only("ppoll")
+    c_ioctl = numba_only("ioctl")
 
 c_prctl = _libc.prctl
 c_prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
@@ -98,8 +101,10 @@ c_pthread_attr_destroy.argtypes = [ctypes.c_void_p]
 c_pthread_attr_destroy.restype = ctypes.c_int
 PTHREAD_ATTR_BYTES = 128  # sizeof(pthread_attr_t) is 56 (x86-64) or 64 (aarch64)
 
+CLOCK_REALTIME = 0
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
+SIOCGSTAMPNS = 0x8907  # the receive time of the last datagram/frame read, a timespec
 MSG_DONTWAIT = 0x40
 POLLIN = 0x0001
 PR_SET_TIMERSLACK = 29
@@ -159,6 +164,41 @@ def send_bytes(
 def recv_bytes(fd: int, buf: np.ndarray) -> int:  # pragma: no cover
     """Receive one datagram/frame without blocking; its length, or -1 when none waits."""
     return int(c_recv(fd, buf.ctypes.data, buf.size, MSG_DONTWAIT))
+
+
+@njit(cache=True, nogil=True)
+def realtime_ns(ts: np.ndarray) -> int:  # pragma: no cover - jitted
+    """CLOCK_REALTIME in ns (the clock of the kernel's receive times)."""
+    c_clock_gettime(CLOCK_REALTIME, ts.ctypes.data)
+    return int(ts[TS_SEC]) * NS_PER_S + int(ts[TS_NSEC])
+
+
+@njit(cache=True, nogil=True)
+def received_at_ns(fd: int, ts: np.ndarray, now_ns: int) -> int:  # pragma: no cover - jitted
+    """When the frame :func:`recv_bytes` returned last reached the socket, on
+    CLOCK_MONOTONIC (``now_ns`` is that clock's time just after the read): the kernel's
+    receive time (SIOCGSTAMPNS, CLOCK_REALTIME) moved by the two clocks' offset now, never
+    later than ``now_ns``. ``now_ns`` itself where the kernel gives none (the socket's
+    stamps not enabled: :func:`enable_receive_times`)."""
+    if c_ioctl(fd, SIOCGSTAMPNS, ts.ctypes.data) != 0:
+        return now_ns
+    stamp = int(ts[TS_SEC]) * NS_PER_S + int(ts[TS_NSEC])
+    arrived = stamp - (realtime_ns(ts) - now_ns)
+    return arrived if arrived < now_ns else now_ns
+
+
+def enable_receive_times(sock: socket.socket) -> bool:
+    """Have the kernel stamp every datagram/frame this socket receives from now on, for
+    :func:`received_at_ns` (the first SIOCGSTAMPNS turns stamping on and, with no frame read
+    yet, answers ENOENT). False where the socket has no receive times (AF_UNIX pairs)."""
+    import errno
+    import fcntl
+
+    try:
+        fcntl.ioctl(sock.fileno(), SIOCGSTAMPNS, bytes(16))
+    except OSError as exc:
+        return exc.errno == errno.ENOENT
+    return True
 
 
 def monotonic_ns() -> int:

@@ -1,5 +1,7 @@
 """firmware_sim in this process, without a bus: the compiled cycle on one end of a datagram
-socket pair, the test on the other (frames in python-can's udp_multicast encoding), run step
+socket pair (``udp=True``: two connected UDP sockets on loopback, whose frames the kernel
+stamps with their receive time), the test on the other (frames in python-can's
+udp_multicast encoding), run step
 by step in the test's thread (``Simulator.step``: the cycle until nothing waits, the Python
 side's work in between). What a test writes before a step is what piled up in the socket
 meanwhile, as for a process that was stopped."""
@@ -34,6 +36,16 @@ def frame(cob_id: int, data: bytes = b"") -> bytes:
     return bytes(pack_message(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)))
 
 
+def udp_pair() -> tuple[socket.socket, socket.socket]:
+    """Two UDP sockets on loopback, each connected to the other."""
+    a, b = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    for s in (a, b):
+        s.bind(("127.0.0.1", 0))
+    a.connect(b.getsockname())
+    b.connect(a.getsockname())
+    return a, b
+
+
 def offline_simulator(subject: str = "none", cfg: Config = CFG, **kwargs: object) -> Simulator:
     """A simulator with no socket and no thread: its nodes, stores and SDO servers work,
     requests to the cycle run in this thread."""
@@ -42,9 +54,11 @@ def offline_simulator(subject: str = "none", cfg: Config = CFG, **kwargs: object
 
 class Rig:
     def __init__(self, subject: str = "A", *, wire_time: bool = False, cfg: Config = CFG,
-                 start: bool = True) -> None:
+                 start: bool = True, udp: bool = False) -> None:
         self.sim = offline_simulator(subject, cfg, wire_time=wire_time)
-        self._ours, self._theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._ours, self._theirs = udp_pair() if udp else socket.socketpair(
+            socket.AF_UNIX, socket.SOCK_DGRAM
+        )
         for s in (self._ours, self._theirs):
             s.setblocking(False)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)

@@ -11,7 +11,7 @@ import pytest
 from firmware_sim import wire
 from firmware_sim.layout import CYCLE_DT, KIND_PDO, NEVER_NS, QUEUE_DT, QUEUE_ROWS
 from kneectl.bus.timing import cycle_answer_wire_s, frame_bits
-from tests.firmware_sim.rig import SYNC, Rig
+from tests.firmware_sim.rig import CFG, SYNC, Rig
 
 US = 1000  # ns
 
@@ -135,11 +135,12 @@ def test_the_cycle_answers_a_sync_no_sooner_than_the_wire_allows(wire_time: bool
 
 
 def test_frames_read_at_once_after_a_stall_push_the_answer_back_by_their_bit_time() -> None:
-    """The model's cost of a stall (docs/reliability.md, 2026-12-23): 7 stale SYNCs and the
-    master's 7 RPDO1s, read in one catch-up with the newest SYNC, are counted one after the
-    other from the moment they were read (the transport gives no time of their own), so the
-    answer to the newest SYNC leaves 1.05 ms late: past the window, for this cycle and, by
-    the backlog, the next; not longer."""
+    """The model's cost of a stall where frames have no receive time of their own (an AF_UNIX
+    pair; udp and SocketCAN had none in the model before 2026-12-24, docs/reliability.md):
+    7 stale SYNCs and the master's 7 RPDO1s, read in one catch-up with the newest SYNC, are
+    counted one after the other from the moment they were read, so the answer to the
+    newest SYNC leaves 1.05 ms late: past the window, for this cycle and, by the backlog,
+    the next; not longer."""
     bus = Bus()
     t0 = 10_000 * US
     for _ in range(7):
@@ -150,3 +151,37 @@ def test_frames_read_at_once_after_a_stall_push_the_answer_back_by_their_bit_tim
     for cob, dlc in ((0x181, 8), (0x182, 4), (0x281, 4)):
         bus.queue_frame(cob, dlc, t0)
     assert bus.drain(t0)[-1] == (0x281, t0 + 1375 * US)
+
+
+def pile_up_and_answer(rig: Rig) -> dict[str, int]:
+    """What the simulator's stall does to the next answer: the master's SYNC and RPDO1 every
+    ms for 7 ms while the cycle is not run (a stopped process), then the newest SYNC."""
+    rig.send(SYNC)
+    rig.step()  # one answer first: the SYNC period is measured
+    rpdo1 = 0x200 + rig.sim.cfg.bus.drive_node_id
+    for _ in range(7):
+        rig.send(SYNC)
+        rig.send(rpdo1, bytes(4))
+        time.sleep(0.001)
+    rig.send(SYNC)
+    rig.step()
+    return rig.sim.counters()
+
+
+def test_frames_read_after_a_stall_count_from_their_arrival() -> None:
+    """With the kernel's receive time of each frame (SIOCGSTAMPNS, loopback UDP as
+    udp_multicast), the frames read in one go after the stall had the bus when they came,
+    not one after the other from the read: the answer to the newest SYNC leaves within the
+    daemon's window. On a socket without receive times (the AF_UNIX pair) the model counts
+    them from the read as before, and the same answer is past the window: the case above."""
+    window_ns = round(CFG.daemon.rx_window_s * 1e9)
+    with Rig(wire_time=True, udp=True) as rig:
+        assert rig.sim.arrays.cycle[0]["receive_times"] == 1
+        stamped = pile_up_and_answer(rig)
+    with Rig(wire_time=True) as rig:
+        assert rig.sim.arrays.cycle[0]["receive_times"] == 0
+        unstamped = pile_up_and_answer(rig)
+    assert stamped["stale_syncs"] == unstamped["stale_syncs"] == 7
+    assert unstamped["answer_max_ns"] > window_ns, unstamped
+    assert stamped["answer_max_ns"] < window_ns, stamped
+    assert stamped["late_answers"] == 0
