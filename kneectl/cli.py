@@ -13,6 +13,7 @@ from typing import Any
 
 from kneectl import __version__
 from kneectl.config import ConfigError, load_config
+from kneectl.daemon.client import DaemonUnavailableError
 
 __all__ = ["main"]
 
@@ -276,6 +277,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except PermissionError as exc:
         print(f"kneectl: {exc}", file=sys.stderr)
+        return 1
+    except DaemonUnavailableError as exc:  # it went away mid-command (a connection reset)
+        print(f"kneectl: the daemon went away: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

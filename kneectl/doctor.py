@@ -119,13 +119,14 @@ def cycle_build_check() -> Check:
 
     directory = aot.build_dir()
     ext, _layout, why_not = aot.usable_build(directory)
+    cache = os.environ.get("NUMBA_CACHE_DIR", "not set: the service sets /var/cache/kneectl/numba")
     if ext is not None:
         return Check("cycle", True, f"the ahead-of-time build {ext}")
     return Check(
         "cycle",
         True,
-        f"numba's ({why_not}); `python -m kneectl.daemon.aot build` as the service's user "
-        "(tools/install does) makes the ahead-of-time build",
+        f"numba's ({why_not}; NUMBA_CACHE_DIR {cache}); `python -m kneectl.daemon.aot build` "
+        "as the service's user (tools/install does) makes the ahead-of-time build",
     )
 
 

@@ -495,7 +495,9 @@ def main() -> int:
     parser.add_argument("--bus", help="INTERFACE:CHANNEL (default: a fresh udp_multicast group)")
     parser.add_argument("--subject", default="A")
     parser.add_argument("--before", type=Path, help="another checkout to compare with, in one run")
-    parser.add_argument("--rounds", type=int, default=3, help="with --before: runs of each")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="runs of each (with --before, or several --cycles)"
+    )
     parser.add_argument(
         "--cycles", default="numba",
         help="comma-separated: numba, ahead-of-time (default: numba)",
@@ -521,8 +523,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         bare = run_bare(bare_spec, cfg.loop.period_s, args.bare_seconds)
         runs = []
-        for r in range(args.rounds if len(cycles) > 1 else 1):
-            for cycle in cycles if r % 2 == 0 else cycles[::-1]:
+        for round_ in range(args.rounds if len(cycles) > 1 else 1):
+            for cycle in cycles if round_ % 2 == 0 else cycles[::-1]:
                 runs.append(run_daemon(spec, args.seconds, args.subject, False, Path(tmp), cycle))
                 if args.busy:
                     runs.append(

@@ -348,7 +348,9 @@ def main() -> int:
         help="comma-separated `kneectl run --cycle` values per interpreter (default: auto)",
     )  # fmt: skip
     args = parser.parse_args()
-    cycles = args.cycles.split(",")
+    # the ahead-of-time build last: it fills the interpreter's numba cache, and the run
+    # before it of the others is the cold one
+    cycles = sorted(args.cycles.split(","), key=lambda c: c == "ahead-of-time")
     if any(c not in ("auto", "numba", "ahead-of-time") for c in cycles):
         parser.error(f"--cycles {args.cycles}: each one of auto, numba, ahead-of-time")
     # a venv's python: made absolute, not resolved (that would leave the venv)

@@ -401,27 +401,46 @@ def warm_cache(at: Layout, release: Path) -> None:
     say(proc.stdout.strip())
 
 
-def c_compiler() -> str | None:
-    """The C compiler the ahead-of-time build would link with (numba.pycc: setuptools')."""
+NO_BUILD = ("the cycle is not built ahead of time: the daemon runs numba's (start-up "
+            "~0.7 s instead of ~0.35 s, docs/deployment.md)")
+
+
+def c_compiler() -> tuple[str | None, str]:
+    """The C compiler the ahead-of-time build would use (numba.pycc: setuptools'), and what
+    it lacks ("" when nothing): pycc compiles a C file against this python's Python.h."""
     import sysconfig
 
     named = (sysconfig.get_config_var("CC") or "cc").split()[0]
-    return shutil.which(named) or shutil.which("cc")
+    compiler = shutil.which(named) or shutil.which("cc")
+    if compiler is None:
+        return None, "no C compiler here"
+    headers = Path(sysconfig.get_path("include")) / "Python.h"
+    if not headers.is_file():
+        return compiler, f"no {headers} here (python3-dev)"
+    return compiler, ""
 
 
 def build_cycle(at: Layout, release: Path, wheels: Path | None) -> None:
-    """The cycle built ahead of time into the numba cache, as the service's user."""
-    compiler = c_compiler()
-    if compiler is None:
-        say("no C compiler here: the cycle is not built ahead of time, the daemon runs "
-            "numba's (start-up ~0.9 s instead of ~0.5 s, docs/deployment.md)")
+    """The cycle built ahead of time into the numba cache, as the service's user. Without a
+    toolchain, or when the build fails, the install goes on and says so: numba's cycle is
+    the same cycle."""
+    compiler, missing = c_compiler()
+    if missing:
+        say(f"{missing}: {NO_BUILD}")
         return
     lock = ROOT / "requirements" / "build.lock"
+    if not lock.is_file():  # a release made before it shipped the build lock
+        say(f"no {lock.relative_to(ROOT)} in this release: {NO_BUILD}")
+        return
     with tempfile.TemporaryDirectory(prefix="kneectl-pycc-") as tmp:
         tools = Path(tmp) / "site"
         source = ["--no-index", "--find-links", str(wheels)] if wheels else []
-        run([release / "bin" / "python", "-m", "pip", "install", "--quiet", "--no-compile",
-             "--require-hashes", "--target", tools, *source, "-r", lock])
+        try:
+            run([release / "bin" / "python", "-m", "pip", "install", "--quiet", "--no-compile",
+                 "--require-hashes", "--target", tools, *source, "-r", lock])
+        except InstallError as exc:
+            say(f"setuptools for the build could not be installed: {NO_BUILD}\n{exc}")
+            return
         for path in (Path(tmp), *Path(tmp).rglob("*")):  # readable by the service's user
             path.chmod(0o755 if path.is_dir() else 0o644)
         say(f"building the cycle ahead of time in {NUMBA_CACHE} as {USER} ({compiler}, "
@@ -434,7 +453,8 @@ def build_cycle(at: Layout, release: Path, wheels: Path | None) -> None:
             capture_output=True, text=True, cwd="/",
         )  # fmt: skip
     if proc.returncode != 0:
-        raise InstallError(f"the ahead-of-time build failed:\n{proc.stdout}{proc.stderr}")
+        say(f"the ahead-of-time build failed: {NO_BUILD}\n{proc.stdout}{proc.stderr[-2000:]}")
+        return
     say(f"the cycle built ahead of time: {proc.stdout.strip()}")
 
 

@@ -174,17 +174,19 @@ def realtime_ns(ts: np.ndarray) -> int:  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
-def received_at_ns(fd: int, ts: np.ndarray, now_ns: int) -> int:  # pragma: no cover - jitted
+def received_at_ns(fd: int, ts: np.ndarray, read_ns: int) -> int:  # pragma: no cover - jitted
     """When the frame :func:`recv_bytes` returned last reached the socket, on
-    CLOCK_MONOTONIC (``now_ns`` is that clock's time just after the read): the kernel's
-    receive time (SIOCGSTAMPNS, CLOCK_REALTIME) moved by the two clocks' offset now, never
-    later than ``now_ns``. ``now_ns`` itself where the kernel gives none (the socket's
+    CLOCK_MONOTONIC (``read_ns`` is that clock's time just after the read): the kernel's
+    receive time (SIOCGSTAMPNS, CLOCK_REALTIME) moved by the two clocks' offset, read back
+    to back here, and never later than ``read_ns`` (a step of the real-time clock cannot put
+    a frame in the future). ``read_ns`` itself where the kernel gives none (the socket's
     stamps not enabled: :func:`enable_receive_times`)."""
     if c_ioctl(fd, SIOCGSTAMPNS, ts.ctypes.data) != 0:
-        return now_ns
+        return read_ns
     stamp = int(ts[TS_SEC]) * NS_PER_S + int(ts[TS_NSEC])
-    arrived = stamp - (realtime_ns(ts) - now_ns)
-    return arrived if arrived < now_ns else now_ns
+    monotonic = now_ns(ts)
+    arrived = stamp - (realtime_ns(ts) - monotonic)
+    return arrived if arrived < read_ns else read_ns
 
 
 def enable_receive_times(sock: socket.socket) -> bool:

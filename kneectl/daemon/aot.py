@@ -5,7 +5,8 @@ that the daemon runs it without importing numba (kneectl/jit.py).
     python -m kneectl.daemon.aot check                    # is there a build this tree can use?
 
 Why: numba's import, its CPU target's set-up and the cycle's load from numba's cache are
-most of the daemon's warm start-up (0.86 s on a 2-vCPU EPYC, docs/deployment.md); a
+most of the daemon's warm start-up (a release on a 2-vCPU EPYC: 0.69 s with numba's cycle,
+0.34 s with this build, docs/deployment.md); a
 process that imports the extension instead starts without them, and without llvmlite's
 ~150 MB of mappings. The same source is compiled (numba.pycc, numba's ahead-of-time
 compiler) for the same argument types, with the GIL released as ``nogil=True`` releases it.
@@ -118,12 +119,32 @@ def _numpy_version() -> str:
     return str(np.__version__)
 
 
+def cpu_identity() -> str:
+    """This CPU's model and feature flags, as a short digest: the build is compiled for the
+    CPU it is built on (``host``), and a build copied to another CPU could run instructions
+    that CPU lacks (numba keys its own cache on the CPU for the same reason)."""
+    import hashlib
+
+    first: dict[str, str] = {}  # the first CPU's entries
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            first.setdefault(key.strip(), value.strip())
+    flags = " ".join(sorted((first.get("flags") or first.get("Features") or "").split()))
+    text = f"{os.uname().machine}|{first.get('model name', '')}|{flags}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def _runtime() -> dict[str, str]:
-    """What an extension must have been built for to load into this interpreter."""
+    """What an extension must have been built for to load into this process: the
+    interpreter, numpy, the sources (kneectl/numba_cache.py's digest: a build in
+    $KNEECTL_CYCLE_DIR is not in a digested directory) and the CPU."""
     return {
         "ext_suffix": str(sysconfig.get_config_var("EXT_SUFFIX")),
         "python": sys.version.split()[0],
         "numpy": _numpy_version(),
+        "source_digest": numba_cache.source_digest(),
+        "cpu": cpu_identity(),
     }
 
 
@@ -135,6 +156,7 @@ class CycleChoice:
     reason: str
     path: Path | None = None  # the extension (AHEAD_OF_TIME)
     layout: Any = None  # the argument layout it was built for (AHEAD_OF_TIME)
+    run_loop: Callable[..., int] | None = None  # its run_loop, imported (AHEAD_OF_TIME)
 
 
 def usable_build(directory: Path) -> tuple[Path | None, Any, str]:
@@ -168,14 +190,25 @@ def choose(asked: str, environ: Mapping[str, str] = os.environ) -> CycleChoice:
         return CycleChoice(NUMBA, "asked for (--cycle numba)")
     directory = build_dir(environ)
     ext, layout, why_not = usable_build(directory)
-    if ext is None:
+    run_loop = None
+    if ext is not None:
+        try:  # it imports no numba: tried here, while numba's cycle can still be had
+            run_loop = _import_run_loop(ext)
+        except (ImportError, OSError, AttributeError) as exc:
+            why_not = (
+                f"the ahead-of-time build {ext} does not load ({exc}): rebuild it "
+                "(python -m kneectl.daemon.aot build)"
+            )
+    if run_loop is None:
         if asked == AHEAD_OF_TIME:
             raise CycleChoiceError(f"--cycle ahead-of-time: {why_not}")
         return CycleChoice(NUMBA, why_not)
     from kneectl import jit
 
     jit.without_numba()
-    return CycleChoice(AHEAD_OF_TIME, f"built for this tree ({directory})", ext, layout)
+    return CycleChoice(
+        AHEAD_OF_TIME, f"built for this tree ({directory})", ext, layout, run_loop
+    )
 
 
 def load_run_loop(choice: CycleChoice, args: tuple[Any, ...]) -> Callable[..., int]:
@@ -190,7 +223,7 @@ def load_run_loop(choice: CycleChoice, args: tuple[Any, ...]) -> Callable[..., i
             "(python -m kneectl.daemon.aot build) or run with --cycle numba"
         )
     try:
-        return _import_run_loop(choice.path)
+        return choice.run_loop or _import_run_loop(choice.path)
     except (ImportError, OSError, AttributeError) as exc:
         raise CycleChoiceError(
             f"the ahead-of-time build {choice.path} does not load ({exc}): rebuild it "
@@ -306,7 +339,6 @@ def build(config: Path | None = None, directory: Path | None = None) -> dict[str
         manifest = {
             "runtime": _runtime(),
             "layout": cycle_layout(args),
-            "source_digest": numba_cache.source_digest(),
             "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
         staged_manifest = Path(scratch) / manifest_path(target).name
@@ -324,15 +356,19 @@ def build(config: Path | None = None, directory: Path | None = None) -> dict[str
     }
 
 
-def _missing_toolchain() -> str:
-    """What the build lacks of setuptools and a C compiler ("" when neither)."""
+def missing_toolchain() -> str:
+    """What the build lacks of setuptools, a C compiler and Python's headers ("" when
+    none): pycc compiles a C file of its own against Python.h and links with the compiler."""
     missing = []
     if importlib.util.find_spec("setuptools") is None:
         missing.append("setuptools")
     compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if shutil.which(compiler) is None and shutil.which("cc") is None:
         missing.append(f"a C compiler ({compiler})")
-    return " and ".join(missing)
+    headers = Path(sysconfig.get_path("include")) / "Python.h"
+    if not headers.is_file():
+        missing.append(f"Python's headers ({headers}: python3-dev)")
+    return ", ".join(missing)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -351,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
         ext, _layout, why_not = usable_build(directory)
         print(f"ahead-of-time cycle: {ext}" if ext else f"no usable build: {why_not}")
         return 0 if ext else 1
-    missing = _missing_toolchain()
+    missing = missing_toolchain()
     if missing:
         print(f"the ahead-of-time build needs {missing}; the daemon will run the cycle with "
               "numba", file=sys.stderr)

@@ -75,10 +75,11 @@ def _socket(args: argparse.Namespace) -> str:
 def _call(args: argparse.Namespace, body: dict[str, Any]) -> tuple[int, dict[str, Any] | None]:
     path = _socket(args)
     try:
-        with Client(path) as client:
-            reply = client.request(body)
+        client = Client(path)
     except DaemonUnavailableError:
         return _no_daemon(path), None
+    with client:  # a daemon that goes away before it answers: kneectl.cli.main says so
+        reply = client.request(body)
     if not reply.get("ok"):
         print(
             f"kneectl {body['cmd']}: {reply.get('message')} [{reply.get('error')}]", file=sys.stderr

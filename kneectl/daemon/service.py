@@ -233,8 +233,10 @@ class Daemon:
         # stay locked in this process (docs/deployment.md, "Footprint"). After READY: reading
         # smaps and unlocking take ~12 ms, which the start-up need not wait for; the cycle is
         # running, torque-free (READY), its own pages locked and on the other side of the
-        # GIL, and munlock/madvise of pages it never touches do not touch its pages
-        native.release_library("libllvmlite.so")
+        # GIL, and munlock/madvise of pages it never touches do not touch its pages. (The
+        # ahead-of-time cycle's process has no LLVM.)
+        if self.cycle.kind == aot.NUMBA:
+            native.release_library("libllvmlite.so")
 
     def _load_cycle(self, loop: ControlLoop) -> None:
         t0 = time.perf_counter()

@@ -37,6 +37,9 @@ BUILD_TIMEOUT_S = 600  # a cold numba cache compiles the cycle first (~25 s here
 def cycle_build(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One build for this module, as tools/install makes it (`python -m kneectl.daemon.aot
     build`), in a directory of its own: the other tests' daemons do not find it."""
+    missing = aot.missing_toolchain()
+    if missing:  # pycc's needs: not installable by the project's own files
+        pytest.skip(f"the ahead-of-time build needs {missing}")
     directory = tmp_path_factory.mktemp("aot")
     proc = subprocess.run(
         [sys.executable, "-m", "kneectl.daemon.aot", "build", "--dir", str(directory)],

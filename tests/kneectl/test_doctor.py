@@ -114,7 +114,7 @@ def test_the_cycle_line_names_the_build_or_why_numbas(
 ) -> None:
     monkeypatch.setenv(aot.ENV_DIR, str(tmp_path))
     none = cycle_build_check()
-    assert none.ok and none.detail.startswith(f"numba's (no ahead-of-time build in {tmp_path})")
+    assert none.ok and none.detail.startswith(f"numba's (no ahead-of-time build in {tmp_path};")
     aot.extension_path(tmp_path).write_bytes(b"")
     aot.manifest_path(tmp_path).write_text(json.dumps({"runtime": aot._runtime(), "layout": {}}))
     built = cycle_build_check()

@@ -14,7 +14,7 @@ import pytest
 
 from kneectl import jit
 from kneectl.config import load_config
-from kneectl.daemon.engine import controller_arrays, cycle_records
+from kneectl.daemon.engine import controller_arrays
 from tests.busutil import REPO_ROOT
 
 WITHOUT_NUMBA = """
@@ -25,7 +25,7 @@ import kneectl.daemon.service
 from kneectl.bus import native
 from kneectl.config import load_config
 from kneectl.daemon import layout
-from kneectl.daemon.engine import controller_arrays, cycle_records
+from kneectl.daemon.engine import controller_arrays
 refused = {}
 for name, call in (("now_ns", lambda: native.now_ns(native.np.zeros(2, native.np.int64))),
                    ("compiler_barrier", layout.compiler_barrier)):
@@ -39,8 +39,6 @@ print(json.dumps({
     "numba": "numba" in sys.modules, "llvmlite": "llvmlite" in sys.modules,
     "refused": refused,
     "arrays": {name: getattr(ctl, name).tolist() for name in ctl._fields},
-    "records": {name: repr(getattr(cycle_records(), name).tolist())
-                for name in cycle_records()._fields},
 }))
 """
 
@@ -82,10 +80,6 @@ def test_the_start_up_arrays_are_numbas_in_plain_python(without_numba: dict[str,
     assert isinstance(arrays, dict)
     for name in ctl._fields:
         np.testing.assert_array_equal(np.array(arrays[name]), getattr(ctl, name), err_msg=name)
-    records = without_numba["records"]
-    assert isinstance(records, dict)
-    for name in cycle_records()._fields:
-        assert records[name] == repr(getattr(cycle_records(), name).tolist()), name
 
 
 def test_numba_cannot_be_turned_off_once_the_kernels_are_imported() -> None:

@@ -295,3 +295,30 @@ def test_an_unedited_config_follows_the_new_default(staged: Path, tmp_path: Path
     new = (staged / "etc/kneectl/kneectl.yaml").read_text()
     assert (root / "etc/kneectl/kneectl.yaml").read_text() == new
     assert not (root / "etc/kneectl/kneectl.yaml.dist").exists()
+
+
+def test_without_a_c_compiler_the_cycle_is_not_built_and_the_install_says_so(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """The ahead-of-time build is an option of the install, not a condition of it: without
+    a toolchain (or when the build fails) the daemon runs numba's cycle."""
+    monkeypatch.setattr(installer.shutil, "which", lambda name: None)
+    ran: list[object] = []
+    monkeypatch.setattr(installer.subprocess, "run", lambda *a, **k: ran.append(a))
+    installer.build_cycle(installer.Layout(tmp_path), tmp_path / "release", None)
+    out = capsys.readouterr().out
+    assert "install: no C compiler here: the cycle is not built ahead of time" in out
+    assert ran == []  # nothing was run
+
+
+def test_a_failed_build_leaves_the_install_going(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    monkeypatch.setattr(installer, "c_compiler", lambda: ("/usr/bin/cc", ""))
+    monkeypatch.setattr(installer, "run", lambda *a, **k: None)  # setuptools "installed"
+    failed = subprocess.CompletedProcess([], 1, stdout="", stderr="pycc: linker error")
+    monkeypatch.setattr(installer.subprocess, "run", lambda *a, **k: failed)
+    installer.build_cycle(installer.Layout(tmp_path), tmp_path / "release", None)
+    out = capsys.readouterr().out
+    assert "the ahead-of-time build failed: the cycle is not built ahead of time" in out
+    assert "pycc: linker error" in out

@@ -57,7 +57,7 @@ def test_ahead_of_time_without_a_build_is_refused(tmp_path: Path) -> None:
         aot.choose("fast", {})
 
 
-@pytest.mark.parametrize("key", ["ext_suffix", "python", "numpy"])
+@pytest.mark.parametrize("key", ["ext_suffix", "python", "numpy", "source_digest", "cpu"])
 def test_a_build_for_another_interpreter_is_not_used(tmp_path: Path, key: str) -> None:
     runtime = {**aot._runtime(), key: "0.0-other"}
     fake_build(tmp_path, runtime)
@@ -66,6 +66,19 @@ def test_a_build_for_another_interpreter_is_not_used(tmp_path: Path, key: str) -
     assert f"is for {key} 0.0-other" in choice.reason and "rebuild it" in choice.reason
     with pytest.raises(aot.CycleChoiceError, match=f"is for {key} 0.0-other"):
         aot.choose("ahead-of-time", {aot.ENV_DIR: str(tmp_path)})
+
+
+def test_auto_with_a_build_that_does_not_load_is_numba_and_says_why(tmp_path: Path) -> None:
+    fake_build(tmp_path)  # its manifest fits; the extension is no extension
+    choice = aot.choose("auto", {aot.ENV_DIR: str(tmp_path)})
+    assert choice.kind == aot.NUMBA and "does not load" in choice.reason, choice
+    with pytest.raises(aot.CycleChoiceError, match="does not load"):
+        aot.choose("ahead-of-time", {aot.ENV_DIR: str(tmp_path)})
+
+
+def test_the_cpu_identity_is_this_cpus_and_stable() -> None:
+    assert aot.cpu_identity() == aot.cpu_identity()
+    assert len(aot.cpu_identity()) == 16
 
 
 def test_an_unreadable_manifest_is_no_build(tmp_path: Path) -> None:

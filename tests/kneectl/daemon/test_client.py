@@ -126,3 +126,16 @@ def test_status_says_the_daemon_went_away_without_a_traceback(
     err = capsys.readouterr().err
     assert code == EXIT_NO_DAEMON
     assert "the daemon went away before it answered" in err and "Traceback" not in err
+
+
+def test_any_command_says_the_daemon_went_away_without_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "control.sock"
+    thread = resetting_socket(path)
+    code = cli_main(["enable", "--socket", str(path)])
+    thread.join(5.0)
+    err = capsys.readouterr().err
+    assert code == EXIT_NO_DAEMON
+    assert "kneectl: the daemon went away" in err and "Traceback" not in err
+    assert "start it" not in err  # it was there: not "no daemon"
