@@ -14,9 +14,9 @@ ways to run:
   target's set-up (0.35-0.5 s and ~0.15 s on a 2-vCPU EPYC, docs/deployment.md) and
   llvmlite's 150 MB of mappings are not paid.
 
-A function that only numba can run (it calls libc through an ``ExternalFunction``, or is
-an intrinsic) raises :class:`NumbaOnlyError`, naming itself, if Python calls it without
-numba, instead of returning something wrong.
+What only numba can run (a libc ``ExternalFunction``, an intrinsic) is a stand-in without
+numba that raises :class:`NumbaOnlyError` naming it, so a function that calls it from
+Python fails by name instead of returning something wrong.
 """
 
 from __future__ import annotations
