@@ -27,12 +27,13 @@ before a gait starts and sends the refusal's ``reason`` back as it is.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from kneectl.config import Config, WearerConfig
+from kneectl.config import Config, GaitConfig, WearerConfig
 from kneectl.control import trajectory as tr
 from kneectl.control.axis import AxisModel, axis_model
 
@@ -68,10 +69,11 @@ class _Shape:
     """The gait's angle and its derivatives per unit phase rate, sampled once: at cycle time
     T the velocity is ``dphase / T`` and the acceleration ``ddphase / T²``."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, gait: GaitConfig) -> None:
         traj = tr.new_trajectory()
-        tr.set_gait(traj, tr.gait_shape(cfg.trajectory.gait), 0.0, 1.0)
+        tr.set_gait(traj, tr.gait_shape(gait), 0.0, 1.0)
         s = tr.sample(traj, np.arange(PHASE_SAMPLES) / PHASE_SAMPLES)
+        s.flags.writeable = False  # shared by every admission of this gait (_shape)
         self.angle_rad = s[:, 0]
         self.dphase = s[:, 1]  # rad per cycle fraction (the velocity at T = 1 s)
         self.ddphase = s[:, 2]
@@ -88,9 +90,17 @@ class _Shape:
         )
 
 
+@functools.lru_cache(maxsize=8)
+def _shape(gait: GaitConfig) -> _Shape:
+    """One sampling per gait shape (a daemon has one): sampling it takes ~6 ms jitted and
+    ~20 ms in plain Python (the daemon on its ahead-of-time cycle, kneectl/jit.py), twice per
+    gait request before this cache."""
+    return _Shape(gait)
+
+
 def gait_load(cfg: Config, model: AxisModel, speed_kph: float) -> GaitLoad:
     """Peak torque and peak knee speed of the configured gait at ``speed_kph``."""
-    return _Shape(cfg).load(model, cfg, speed_kph)
+    return _shape(cfg.trajectory.gait).load(model, cfg, speed_kph)
 
 
 def _bounds(cfg: Config) -> tuple[float, float]:
@@ -114,7 +124,7 @@ def highest_admissible_speed_kph(cfg: Config, model: AxisModel) -> tuple[float, 
     """The highest admissible speed (to 0.01 km/h; 0 if none is), and the criterion that
     stops the next step up: "torque", "velocity" or, when the scan reaches it, "max_speed".
     The scan is upward from 0.01 km/h (admissibility is monotone in speed, see above)."""
-    shape = _Shape(cfg)
+    shape = _shape(cfg.trajectory.gait)
     top = cfg.trajectory.gait.max_speed_kph
     steps = math.floor(top / SPEED_STEP_KPH + 1e-9)
     best = 0.0
