@@ -93,7 +93,14 @@ from firmware_sim.physics import advance_leg
 from firmware_sim.wire import due, enqueue, heard, wake_ns
 from kneectl.bus import frames as fr
 from kneectl.bus.layout import HEARTBEAT_BASE, NMT_COB
-from kneectl.bus.native import c_ppoll, now_ns, received_at_ns, recv_bytes, send_bytes
+from kneectl.bus.native import (
+    c_ppoll,
+    clock_offset_ns,
+    now_ns,
+    received_at_ns,
+    recv_bytes,
+    send_bytes,
+)
 
 __all__ = [
     "COMMAND_ENTER_BOOTUP",
@@ -355,15 +362,23 @@ def _route(a: SimArrays, frame: np.ndarray) -> int:  # pragma: no cover - jitted
 
 
 @cyclic
-def _arrived(a: SimArrays, now_ns: int) -> int:  # pragma: no cover - jitted
+def _clock_offset(a: SimArrays) -> int:  # pragma: no cover - jitted
+    """The real-time clock's offset for :func:`_arrived` (0 where the socket has no receive
+    times: not needed, not read)."""
+    return clock_offset_ns(a.scratch) if a.cycle[0].receive_times else 0
+
+
+@cyclic
+def _arrived(a: SimArrays, now_ns: int, offset_ns: int) -> int:  # pragma: no cover - jitted
     """When the frame just read reached the socket: the kernel's receive time where the
     socket has them, else ``now_ns``. What the wire model counts a heard frame from: frames
     read in one go after a stall came one by one, and counting each from the moment of the
-    read stacked their bit times behind it (1.05 ms for 7 SYNC-RPDO pairs, test_wire.py)."""
+    read stacked their bit times behind it (1.05 ms for 7 SYNC-RPDO pairs, test_wire.py).
+    One system call per frame (the clocks' offset is read once per pass)."""
     c = a.cycle[0]
     if c.receive_times == 0:
         return now_ns
-    return received_at_ns(c.fd, a.scratch, now_ns)
+    return received_at_ns(c.fd, a.scratch, now_ns, offset_ns)
 
 
 @cyclic
@@ -399,7 +414,9 @@ def _is_sync(a: SimArrays, frame: np.ndarray) -> bool:  # pragma: no cover - jit
 
 
 @cyclic
-def _catch_up(a: SimArrays, first_ns: int, first_arrived_ns: int) -> None:  # pragma: no cover
+def _catch_up(
+    a: SimArrays, first_ns: int, first_arrived_ns: int, offset_ns: int
+) -> None:  # pragma: no cover - jitted
     """``a.frame`` is a SYNC: read what is queued behind it without waiting, answer only the
     newest SYNC of them, handle every other frame in order."""
     c = a.cycle[0]
@@ -418,7 +435,7 @@ def _catch_up(a: SimArrays, first_ns: int, first_arrived_ns: int) -> None:  # pr
             c.receive_errors += 1
             continue
         c.frames_in += 1
-        batch[count, ARRIVED] = _arrived(a, _clock(a))
+        batch[count, ARRIVED] = _arrived(a, _clock(a), offset_ns)
         if _is_sync(a, row):
             newest = count
         count += 1
@@ -440,6 +457,8 @@ def _catch_up(a: SimArrays, first_ns: int, first_arrived_ns: int) -> None:  # pr
 def _receive(a: SimArrays) -> None:  # pragma: no cover - jitted
     """Every frame waiting in the socket, without blocking."""
     c = a.cycle[0]
+    offset = 0
+    first = True
     while True:
         n = recv_bytes(c.fd, a.io)
         if n < 0:
@@ -449,9 +468,12 @@ def _receive(a: SimArrays) -> None:  # pragma: no cover - jitted
             c.receive_errors += 1  # e.g. a datagram on the port that is no frame
             continue
         c.frames_in += 1
-        arrived = _arrived(a, now)
+        if first:
+            offset = _clock_offset(a)
+            first = False
+        arrived = _arrived(a, now, offset)
         if _is_sync(a, a.frame):
-            _catch_up(a, now, arrived)
+            _catch_up(a, now, arrived, offset)
         else:
             _dispatch(a, a.frame, now, arrived)
 

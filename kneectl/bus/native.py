@@ -174,18 +174,26 @@ def realtime_ns(ts: np.ndarray) -> int:  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
-def received_at_ns(fd: int, ts: np.ndarray, read_ns: int) -> int:  # pragma: no cover - jitted
+def clock_offset_ns(ts: np.ndarray) -> int:  # pragma: no cover - jitted
+    """CLOCK_REALTIME minus CLOCK_MONOTONIC now, the two read back to back."""
+    monotonic = now_ns(ts)
+    return realtime_ns(ts) - monotonic
+
+
+@njit(cache=True, nogil=True)
+def received_at_ns(
+    fd: int, ts: np.ndarray, read_ns: int, offset_ns: int
+) -> int:  # pragma: no cover - jitted
     """When the frame :func:`recv_bytes` returned last reached the socket, on
     CLOCK_MONOTONIC (``read_ns`` is that clock's time just after the read): the kernel's
-    receive time (SIOCGSTAMPNS, CLOCK_REALTIME) moved by the two clocks' offset, read back
-    to back here, and never later than ``read_ns`` (a step of the real-time clock cannot put
-    a frame in the future). ``read_ns`` itself where the kernel gives none (the socket's
-    stamps not enabled: :func:`enable_receive_times`)."""
+    receive time (SIOCGSTAMPNS, CLOCK_REALTIME) less ``offset_ns`` (:func:`clock_offset_ns`,
+    read once per batch of frames: it moves by the real-time clock's slew only), never later
+    than ``read_ns`` (a step of the real-time clock cannot put a frame in the future).
+    ``read_ns`` itself where the kernel gives none (the socket's stamps not enabled:
+    :func:`enable_receive_times`)."""
     if c_ioctl(fd, SIOCGSTAMPNS, ts.ctypes.data) != 0:
         return read_ns
-    stamp = int(ts[TS_SEC]) * NS_PER_S + int(ts[TS_NSEC])
-    monotonic = now_ns(ts)
-    arrived = stamp - (realtime_ns(ts) - monotonic)
+    arrived = int(ts[TS_SEC]) * NS_PER_S + int(ts[TS_NSEC]) - offset_ns
     return arrived if arrived < read_ns else read_ns
 
 

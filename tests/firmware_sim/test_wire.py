@@ -168,20 +168,32 @@ def pile_up_and_answer(rig: Rig) -> dict[str, int]:
     return rig.sim.counters()
 
 
+def test_heard_frames_counted_from_their_arrival_do_not_stack() -> None:
+    """The same 7 ms as above, each frame counted from when it came (the kernel's receive
+    time): the bus is free at the newest SYNC, and its answer leaves after its own 325 µs of
+    wire time, not 1375 µs."""
+    bus = Bus()
+    t0 = 10_000 * US
+    for k in range(7, 0, -1):
+        wire.heard(bus.cycle, t0 - k * 1000 * US, 0, False)  # a SYNC every ms
+        wire.heard(bus.cycle, t0 - k * 1000 * US + 200 * US, 4, False)  # its RPDO1
+    wire.heard(bus.cycle, t0, 0, False)  # the newest SYNC
+    assert bus.cycle[0]["bus_free_ns"] == t0
+    for cob, dlc in ((0x181, 8), (0x182, 4), (0x281, 4)):
+        bus.queue_frame(cob, dlc, t0)
+    assert bus.drain(t0)[-1] == (0x281, t0 + 325 * US)
+
+
 def test_frames_read_after_a_stall_count_from_their_arrival() -> None:
-    """With the kernel's receive time of each frame (SIOCGSTAMPNS, loopback UDP as
-    udp_multicast), the frames read in one go after the stall had the bus when they came,
-    not one after the other from the read: the answer to the newest SYNC leaves within the
-    daemon's window. On a socket without receive times (the AF_UNIX pair) the model counts
-    them from the read as before, and the same answer is past the window: the case above."""
-    window_ns = round(CFG.daemon.rx_window_s * 1e9)
+    """The simulator on loopback UDP (receive times, as on udp_multicast and SocketCAN): the
+    master's SYNC and RPDO1 every ms for 7 ms while the cycle is not run, then the newest
+    SYNC; its answer leaves within the daemon's window (here 387 µs after the read, and
+    1403 µs on an AF_UNIX pair, which has no receive times: 2026-12-24, this machine)."""
     with Rig(wire_time=True, udp=True) as rig:
         assert rig.sim.arrays.cycle[0]["receive_times"] == 1
-        stamped = pile_up_and_answer(rig)
+        counters = pile_up_and_answer(rig)
+    assert counters["stale_syncs"] == 7
+    assert counters["answer_max_ns"] < round(CFG.daemon.rx_window_s * 1e9), counters
+    assert counters["late_answers"] == 0
     with Rig(wire_time=True) as rig:
-        assert rig.sim.arrays.cycle[0]["receive_times"] == 0
-        unstamped = pile_up_and_answer(rig)
-    assert stamped["stale_syncs"] == unstamped["stale_syncs"] == 7
-    assert unstamped["answer_max_ns"] > window_ns, unstamped
-    assert stamped["answer_max_ns"] < window_ns, stamped
-    assert stamped["late_answers"] == 0
+        assert rig.sim.arrays.cycle[0]["receive_times"] == 0  # the pair: none to be had
