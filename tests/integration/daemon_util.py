@@ -115,6 +115,18 @@ def within_envelope(edits: dict[str, Any], period_s: float) -> dict[str, Any]:
     for key in ("pdo_missing_in_window_max", "held_in_window_max",
                 "encoder_disagreement_in_window_max"):
         out[f"limits.{key}"] = min(bench[f"limits.{key}"], window - 1)
+    # not in the bench profile: the shipped values, held to the envelope and the window
+    # where the period is long (the VM's 50 ms: 4 cycles; kneectl/config.py refuses the rest)
+    shipped = load_config()
+    for key in ("torque_following_cycles", "encoder_disagreement_cycles"):
+        given = out.get(f"limits.{key}", bench.get(f"limits.{key}"))
+        out[f"limits.{key}"] = min(given or getattr(shipped.limits, key), most)
+    reversals = "limits.torque_reversals_in_window_max"
+    given = out.get(reversals, bench.get(reversals))
+    out[reversals] = min(given or shipped.limits.torque_reversals_in_window_max, window - 1)
+    torque_free = "daemon.fault_torque_free_s"
+    given_s = out.get(torque_free, bench.get(torque_free))
+    out[torque_free] = min(given_s or shipped.daemon.fault_torque_free_s, LOST_DETECTION_MAX_S)
     for key in ("daemon.drive_heartbeat_ms", "daemon.sensor_heartbeat_ms",
                 "bus.heartbeat_period_ms"):
         out[key] = min(out[key], max(10, SLOW_HEARTBEAT_MS))
