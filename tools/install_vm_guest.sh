@@ -88,7 +88,9 @@ echo "== firmware-sim on can0 (from the installed venv)"
 t=$(now)
 systemd-run --unit=firmware-sim --setenv=NUMBA_CACHE_DIR=/var/cache/firmware-sim \
     /opt/kneectl/venv/bin/firmware-sim --bus socketcan:can0 --config /etc/kneectl/kneectl.yaml
-check "firmware-sim heartbeat on can0" wait_for 300 heartbeat_on_can0 2
+# its cycle compiles first, cold, under UML: 12-51 s on the machine of 2026-12-15, over 300 s
+# on the 2-vCPU EPYC of 2026-12-24 (its native compile there 90-100 s)
+check "firmware-sim heartbeat on can0" wait_for 900 heartbeat_on_can0 2
 timing firmware_sim_up "$(since "$t")"
 systemctl is-active --quiet firmware-sim || journalctl -u firmware-sim --no-pager | tail -20
 
