@@ -279,7 +279,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"kneectl: {exc}", file=sys.stderr)
         return 1
     except DaemonUnavailableError as exc:  # it went away mid-command (a connection reset)
-        print(f"kneectl: the daemon went away: {exc}", file=sys.stderr)
+        print(f"kneectl: the daemon went away before it answered: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

@@ -178,11 +178,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
         return client
     with client:
         if not args.watch:
-            try:
-                reply = client.request({"cmd": "status"})
-            except DaemonUnavailableError:
-                print("kneectl: the daemon went away before it answered", file=sys.stderr)
-                return EXIT_NO_DAEMON
+            reply = client.request({"cmd": "status"})  # gone meanwhile: kneectl.cli.main
             if args.json:
                 print(json.dumps(reply["status"]))
             else:

@@ -116,14 +116,21 @@ def test_a_connection_reset_before_the_answer_is_the_daemon_gone(tmp_path: Path)
     thread.join(5.0)
 
 
+def command_on_a_resetting_socket(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> tuple[int, str]:
+    """`kneectl COMMAND` against a daemon that goes away before it answers: exit, stderr."""
+    path = tmp_path / "control.sock"
+    thread = resetting_socket(path)
+    code = cli_main([command, "--socket", str(path)])
+    thread.join(5.0)
+    return code, capsys.readouterr().err
+
+
 def test_status_says_the_daemon_went_away_without_a_traceback(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "control.sock"
-    thread = resetting_socket(path)
-    code = cli_main(["status", "--socket", str(path)])
-    thread.join(5.0)
-    err = capsys.readouterr().err
+    code, err = command_on_a_resetting_socket("status", tmp_path, capsys)
     assert code == EXIT_NO_DAEMON
     assert "the daemon went away before it answered" in err and "Traceback" not in err
 
@@ -131,11 +138,7 @@ def test_status_says_the_daemon_went_away_without_a_traceback(
 def test_any_command_says_the_daemon_went_away_without_a_traceback(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "control.sock"
-    thread = resetting_socket(path)
-    code = cli_main(["enable", "--socket", str(path)])
-    thread.join(5.0)
-    err = capsys.readouterr().err
+    code, err = command_on_a_resetting_socket("enable", tmp_path, capsys)
     assert code == EXIT_NO_DAEMON
     assert "kneectl: the daemon went away" in err and "Traceback" not in err
     assert "start it" not in err  # it was there: not "no daemon"
