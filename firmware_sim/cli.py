@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -44,6 +45,17 @@ class _OneLineParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"{PROG}: error: {message} (see --help)\n")
         raise SystemExit(EXIT_USAGE)
+
+
+def _cpu(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    allowed = sorted(os.sched_getaffinity(0))
+    if value != -1 and value not in allowed:
+        raise argparse.ArgumentTypeError(f"CPU {value} is not one of this process's CPUs {allowed}")
+    return value
 
 
 def _fault_help() -> str:
@@ -83,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "firmware is never delayed by the host's load; where not permitted, normal "
                    "scheduling with a warning; 0: normal scheduling "
                    f"(default {DEFAULT_RT_PRIORITY})")
+    p.add_argument("--cpu", type=_cpu, default=-1, metavar="N",
+                   help="pin the cycle's thread to CPU N (default: any). On a VM, the CPU of "
+                   "the daemon's cycle (daemon.cpu) makes a stall of that CPU stop both, as a "
+                   "host stall does with a real drive (docs/firmware_sim.md)")
     p.add_argument("--no-wire-time", action="store_true",
                    help="frames leave at once instead of after their bit time at bus.bitrate "
                    "(the CAN wire model, on by default: docs/firmware_sim.md)")
@@ -154,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     gc.freeze()  # start-up objects out of the collector's way
     try:
         sim.boot()
-        sim.start(args.rt_priority)
+        sim.start(args.rt_priority, args.cpu)
         for warning in sim.realtime.warnings:
             sys.stderr.write(f"{PROG}: warning: {warning}\n")
         sim.serve(lambda: bool(stop))

@@ -174,6 +174,7 @@ class RealtimeSetup:
     scheduler: str = "SCHED_OTHER"
     timer_slack_ns: int | None = None
     memory_locked: bool = False
+    cpu: int | None = None  # the CPU the cycle's thread is pinned to (None: any)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -311,11 +312,12 @@ class Simulator:
         for injection in self._boot_injections:
             self.inject(injection)
 
-    def start(self, rt_priority: int) -> None:
-        """The cycle on its own thread (SCHED_FIFO ``rt_priority`` where permitted, 0: no)."""
+    def start(self, rt_priority: int, cpu: int = -1) -> None:
+        """The cycle on its own thread (SCHED_FIFO ``rt_priority`` where permitted, 0: no),
+        pinned to ``cpu`` (-1: any)."""
         ready = threading.Event()
         self._thread = threading.Thread(
-            target=self._thread_main, args=(rt_priority, ready), name="firmware-sim-cycle",
+            target=self._thread_main, args=(rt_priority, cpu, ready), name="firmware-sim-cycle",
             daemon=True,
         )
         self.link.alive = self._thread.is_alive
@@ -323,7 +325,7 @@ class Simulator:
         self._thread.start()
         ready.wait()
 
-    def _thread_main(self, rt_priority: int, ready: threading.Event) -> None:
+    def _thread_main(self, rt_priority: int, cpu: int, ready: threading.Event) -> None:
         rt = self.realtime
         if native.set_timer_slack_ns(1):
             rt.timer_slack_ns = 1
@@ -336,6 +338,12 @@ class Simulator:
                     f"no SCHED_FIFO {rt_priority} ({exc.strerror}): the cycle runs under "
                     "SCHED_OTHER and the machine's load delays its answers"
                 )
+        if cpu >= 0:
+            try:
+                os.sched_setaffinity(0, {cpu})
+                rt.cpu = cpu
+            except OSError as exc:
+                rt.warnings.append(f"could not pin the cycle's thread to CPU {cpu}: {exc.strerror}")
         ready.set()
         self.passes = int(run_cycle(self.arrays))
 

@@ -232,7 +232,17 @@ def main() -> int:
         type=float,
         help="bare reference loop length (default: the soak's length, at most 120 s)",
     )
+    parser.add_argument(
+        "--cpu",
+        type=int,
+        default=-1,
+        help="pin both cycles, the daemon's (daemon.cpu) and the simulator's, to this CPU "
+        "(default: each where the kernel puts it): a stall of that CPU then stops both",
+    )
     args = parser.parse_args()
+    cpus = sorted(os.sched_getaffinity(0))
+    if args.cpu != -1 and args.cpu not in cpus:
+        parser.error(f"--cpu {args.cpu}: not one of this process's CPUs {cpus}")
     pid = os.getpid() & 0xFFFF
     spec = BusSpec("udp_multicast", f"239.205.{pid >> 8}.{pid & 0xFF}")
     seconds = args.minutes * 60.0
@@ -262,6 +272,8 @@ def main() -> int:
                 args.subject,
                 "--rt-priority",
                 "50",
+                "--cpu",
+                str(args.cpu),
             ],
             stdout=sim_log,
             stderr=subprocess.STDOUT,
@@ -276,7 +288,7 @@ def main() -> int:
         daemon_log = (tmpdir / "daemon.log").open("wb")
         sock = str(tmpdir / "control.sock")
         config = tmpdir / "kneectl.yaml"  # this machine's stalls are not what a soak tests
-        config.write_text(edited_yaml(BENCH_PROFILE, SOAK_EDITS))
+        config.write_text(edited_yaml(BENCH_PROFILE, {**SOAK_EDITS, "daemon.cpu": args.cpu}))
         daemon = subprocess.Popen(
             daemon_argv(config, spec, sock, tmpdir, tmpdir / "state"),
             stdout=daemon_log,
@@ -413,6 +425,7 @@ def main() -> int:
             "steal_s_total": round(samples[-1]["steal_s"] - samples[0]["steal_s"], 3),
             "steal_s_most_between_samples": round(max(steal), 3) if steal else None,
             "bare_loop": bare,
+            "cpu": args.cpu,
             "pass": ok,
             "run_dir": str(tmpdir),
         }
@@ -422,7 +435,11 @@ def main() -> int:
         else:
             print(f"the run's telemetry and logs are kept in {tmpdir}", file=sys.stderr)
     print(f"## Soak: {args.minutes:g} min of continuous gait at 1 kHz against firmware_sim\n")
-    print(f"Command: `.venv/bin/python tools/soak.py --minutes {args.minutes:g}`\n")
+    pinned = f" --cpu {args.cpu}" if args.cpu != -1 else ""
+    print(f"Command: `.venv/bin/python tools/soak.py --minutes {args.minutes:g}{pinned}`\n")
+    print(
+        f"- both cycles on CPU {args.cpu}" if pinned else "- the cycles on any CPU (not pinned)"
+    )
     print(f"- {result['loop_cycles']} cycles, {gaits} gait commands of 20 cycles")
     print(
         f"- RSS after {args.warmup_s:g} s of warm-up: {fmt_mb(result['rss_mb_after_warmup_first'])}"

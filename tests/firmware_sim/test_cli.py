@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import signal
@@ -31,6 +32,8 @@ def run_cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[
     ("--inject", "drive.delay_tpdos_us=2000000"),  # above 0x5F00:04's HighLimit
     ("--config", "/nonexistent/kneectl.yaml"),
     ("--subject", "Z"),
+    ("--cpu", "4096"),  # not one of this machine's CPUs
+    ("--cpu", "one"),
     ("--frobnicate",),
 ])
 def test_bad_arguments_one_line_exit_2_and_silence_on_the_bus(
@@ -63,6 +66,21 @@ def test_bad_config_file(tmp_path: Path, bus_spec: BusSpec) -> None:
 def test_signals_end_it_with_status_0(start_firmware_sim: StartSim, sig: int) -> None:
     sim = start_firmware_sim()
     assert sim.stop(sig) == 0, sim.log()
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="one CPU: nothing to pin to")
+def test_cpu_pins_the_cycle_thread_alone(start_firmware_sim: StartSim) -> None:
+    """--cpu N: the cycle's thread runs on CPU N only; the Python threads stay anywhere."""
+    cpu = max(os.sched_getaffinity(0))
+    sim: SimProcess = start_firmware_sim("--cpu", str(cpu))
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{sim.proc.pid}/task")]
+        pinned = [t for t in tids if os.sched_getaffinity(t) == {cpu}]
+        assert len(pinned) == 1, (tids, [os.sched_getaffinity(t) for t in tids])
+        if os.geteuid() == 0:  # SCHED_FIFO permitted: the pinned thread is the cycle's
+            assert os.sched_getscheduler(pinned[0]) == os.SCHED_FIFO
+    finally:
+        assert sim.stop() == 0, sim.log()
 
 
 def test_entry_points() -> None:
