@@ -58,6 +58,13 @@ GUEST_PACKAGES = (
     "iproute2",
     "kmod",
     "procps",
+    # a C compiler (and C++: numba.pycc will not build without), Python's headers:
+    # tools/install builds the cycle ahead of time and the service runs it under its own
+    # hardening (the no-compiler path: tests/tools/test_install.py)
+    "gcc",
+    "g++",
+    "libc6-dev",
+    "python3-dev",
 )
 BENCH_PERIOD_S = 0.05  # tools/test-vcan's: the bench profile
 

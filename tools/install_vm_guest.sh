@@ -57,13 +57,14 @@ check "unit known to systemd" systemctl cat kneectl.service
 check "enabled at boot" systemctl is-enabled kneectl.service
 check "numba cache warmed" test -n "$(find /var/cache/kneectl/numba -name '*.nbi' -print -quit)"
 du -sk /var/cache/kneectl/numba | awk '{printf "TIME numba_cache_mb %.3f\n", $1/1024}'
-# the cycle built ahead of time where the guest has a C compiler (the base image has none)
-if command -v cc > /dev/null 2>&1; then
+# the cycle built ahead of time where the guest has a toolchain (the image has one)
+toolchain() { command -v cc && command -v c++; } > /dev/null 2>&1
+if toolchain; then
     check "the cycle built ahead of time" \
         sh -c "find /var/cache/kneectl/numba -path '*/aot/*' -name 'kneectl_cycle*.so' | grep -q ."
 else
-    check "no C compiler: the ahead-of-time build skipped, and said so" \
-        grep -q "no C compiler here" "$out/checks.log"
+    check "no toolchain: the ahead-of-time build skipped, and said so" \
+        grep -q "no C.* compiler here" "$out/checks.log"
 fi
 # a therapist who runs the exoskeleton (in the group kneectl) and a user who is not
 check "users therapist (group kneectl) and visitor" sh -c \
@@ -101,6 +102,10 @@ timing start_warm_systemctl "$(since "$t")"
 timing ready_warm "$(ready_s)"
 check "active" systemctl is-active kneectl
 check "status as a member of kneectl: READY" state_is READY
+if toolchain; then
+    check "the service runs the cycle built ahead of time" sh -c \
+        "runuser -u therapist -- kneectl status --json | grep -q '\"cycle_build\": \"ahead-of-time\"'"
+fi
 runuser -u therapist -- kneectl status
 check "status as another user: refused" sh -c "! runuser -u visitor -- kneectl status 2> $out/visitor.txt"
 check "refusal says why" grep -q "not allowed to use the control socket" "$out/visitor.txt"

@@ -417,7 +417,21 @@ def c_compiler() -> tuple[str | None, str]:
     headers = Path(sysconfig.get_path("include")) / "Python.h"
     if not headers.is_file():
         return compiler, f"no {headers} here (python3-dev)"
+    if not compiles_cxx(compiler):
+        return compiler, f"no C++ compiler here ({compiler} -x c++ fails; pycc checks for one: g++)"
     return compiler, ""
+
+
+def compiles_cxx(compiler: str) -> bool:
+    """Whether ``compiler`` compiles C++: numba.pycc refuses to build unless the compiler
+    takes a .cxx file too (gcc without g++ does not: no cc1plus)."""
+    try:
+        proc = subprocess.run([compiler, "-x", "c++", "-fsyntax-only", "-"],
+                              input="int main(void) { return 0; }\n", capture_output=True,
+                              text=True, timeout=120)  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return proc.returncode == 0
 
 
 def build_cycle(at: Layout, release: Path, wheels: Path | None) -> None:

@@ -119,18 +119,28 @@ def _numpy_version() -> str:
     return str(np.__version__)
 
 
+CPUINFO = Path("/proc/cpuinfo")
+CPU_UNKNOWN = (
+    f"this CPU cannot be told: {CPUINFO} has no feature flags here (a unit with "
+    "ProcSubset=pid hides it), and a build for another CPU could run instructions this one lacks"
+)
+
+
 def cpu_identity() -> str:
-    """This CPU's model and feature flags, as a short digest: the build is compiled for the
-    CPU it is built on (``host``), and a build copied to another CPU could run instructions
-    that CPU lacks (numba keys its own cache on the CPU for the same reason)."""
+    """This CPU's model and feature flags, as a short digest ("" when they cannot be read):
+    the build is compiled for the CPU it is built on (``host``), and a build copied to
+    another CPU could run instructions that CPU lacks (numba keys its own cache on the CPU
+    for the same reason)."""
     import hashlib
 
     first: dict[str, str] = {}  # the first CPU's entries
     with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
+        for line in CPUINFO.read_text().splitlines():
             key, _, value = line.partition(":")
             first.setdefault(key.strip(), value.strip())
     flags = " ".join(sorted((first.get("flags") or first.get("Features") or "").split()))
+    if not flags:
+        return ""
     text = f"{os.uname().machine}|{first.get('model name', '')}|{flags}"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -171,6 +181,8 @@ def usable_build(directory: Path) -> tuple[Path | None, Any, str]:
     except (OSError, ValueError, KeyError, TypeError) as exc:
         return None, None, f"{manifest}: unreadable ({exc})"
     runtime = _runtime()
+    if not runtime["cpu"]:
+        return None, None, CPU_UNKNOWN
     for key, have in runtime.items():
         if for_runtime.get(key) != have:
             return None, None, (
@@ -356,18 +368,40 @@ def build(config: Path | None = None, directory: Path | None = None) -> dict[str
     }
 
 
+def compiles_cxx(compiler: str) -> bool:
+    """Whether ``compiler`` compiles C++: numba.pycc refuses to build unless the compiler
+    takes a .cxx file too (gcc without g++ does not: no cc1plus)."""
+    try:
+        proc = subprocess.run(
+            [compiler, "-x", "c++", "-fsyntax-only", "-"],
+            input="int main(void) { return 0; }\n",
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return proc.returncode == 0
+
+
 def missing_toolchain() -> str:
-    """What the build lacks of setuptools, a C compiler and Python's headers ("" when
-    none): pycc compiles a C file of its own against Python.h and links with the compiler."""
+    """What the build lacks of setuptools, a C (and C++) compiler and Python's headers (""
+    when none): pycc compiles a C file of its own against Python.h and links with the
+    compiler, after checking that the compiler takes C++ too."""
     missing = []
     if importlib.util.find_spec("setuptools") is None:
         missing.append("setuptools")
-    compiler = (sysconfig.get_config_var("CC") or "cc").split()[0]
-    if shutil.which(compiler) is None and shutil.which("cc") is None:
-        missing.append(f"a C compiler ({compiler})")
+    named = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    compiler = shutil.which(named) or shutil.which("cc")
+    if compiler is None:
+        missing.append(f"a C compiler ({named})")
+    elif not compiles_cxx(compiler):
+        missing.append(f"a C++ compiler ({compiler} -x c++ fails; pycc checks for one: g++)")
     headers = Path(sysconfig.get_path("include")) / "Python.h"
     if not headers.is_file():
         missing.append(f"Python's headers ({headers}: python3-dev)")
+    if not cpu_identity():
+        missing.append(f"the CPU's feature flags ({CPUINFO}: the CPU the build is for)")
     return ", ".join(missing)
 
 

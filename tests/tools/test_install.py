@@ -311,6 +311,22 @@ def test_without_a_c_compiler_the_cycle_is_not_built_and_the_install_says_so(
     assert ran == []  # nothing was run
 
 
+def test_a_c_compiler_without_cxx_is_no_toolchain_and_the_install_says_so(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """gcc without g++ (a Debian guest with gcc and python3-dev only): numba.pycc refuses
+    it, so the installer does not try and names what is missing."""
+    cc = tmp_path / "cc"
+    cc.write_text('#!/bin/sh\n[ "$2" = "c++" ] && exit 1\nexit 0\n')
+    cc.chmod(0o755)
+    monkeypatch.setattr(installer.shutil, "which", lambda name: str(cc))
+    monkeypatch.setattr(installer.Path, "is_file", lambda self: True)  # Python.h "present"
+    assert installer.c_compiler() == (str(cc), f"no C++ compiler here ({cc} -x c++ fails; "
+                                      "pycc checks for one: g++)")
+    installer.build_cycle(installer.Layout(tmp_path), tmp_path / "release", None)
+    assert "no C++ compiler here" in capsys.readouterr().out
+
+
 def test_a_failed_build_leaves_the_install_going(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:

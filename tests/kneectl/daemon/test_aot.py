@@ -137,3 +137,40 @@ def test_a_build_that_does_not_load_is_refused_not_a_traceback(
     choice = aot.CycleChoice(aot.AHEAD_OF_TIME, "test", ext, built)
     with pytest.raises(aot.CycleChoiceError, match=r"does not load .*--cycle numba"):
         aot.load_run_loop(choice, loop._args())
+
+
+def fake_compiler(tmp_path: Path, takes_cxx: bool) -> Path:
+    """A ``cc`` that compiles C, and C++ only when ``takes_cxx`` (gcc without g++: no cc1plus)."""
+    cc = tmp_path / "cc"
+    status = 0 if takes_cxx else 1
+    cc.write_text(f'#!/bin/sh\n[ "$1 $2" = "-x c++" ] && exit {status}\nexit 0\n')
+    cc.chmod(0o755)
+    return cc
+
+
+@pytest.mark.parametrize("takes_cxx", [True, False])
+def test_a_compiler_without_cxx_is_named_as_what_the_build_lacks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, takes_cxx: bool
+) -> None:
+    """numba.pycc checks that the compiler takes a .cxx file before it builds anything: a
+    guest with gcc but not g++ failed the build with pycc's own conda advice (install-vm,
+    2026-12-24); the check names the C++ compiler instead, before the build."""
+    cc = fake_compiler(tmp_path, takes_cxx)
+    monkeypatch.setattr(aot.shutil, "which", lambda name: str(cc))
+    assert aot.compiles_cxx(str(cc)) is takes_cxx
+    missing = aot.missing_toolchain()
+    assert ("a C++ compiler" in missing) is not takes_cxx, missing
+
+
+def test_a_cpu_that_cannot_be_told_uses_no_build_and_builds_none(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Under ProcSubset=pid /proc/cpuinfo is hidden: the build's CPU cannot be checked, so
+    it is not used, and the reason says why (not "is for cpu X, this is Y"); nor is a build
+    made that could not be checked."""
+    fake_build(tmp_path)
+    monkeypatch.setattr(aot, "CPUINFO", tmp_path / "no-cpuinfo")
+    assert aot.cpu_identity() == ""
+    choice = aot.choose("auto", {aot.ENV_DIR: str(tmp_path)})
+    assert choice.kind == aot.NUMBA and choice.reason == aot.CPU_UNKNOWN
+    assert "the CPU's feature flags" in aot.missing_toolchain()
