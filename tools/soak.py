@@ -64,6 +64,20 @@ RSS_LIMIT_MB = 1.0
 SOAK_EDITS = {"limits.overruns_in_row": most_lost_cycles(0.001)}  # the envelope's most: 200 ms
 
 
+def shared_cpu() -> int:
+    """The CPU both cycles share by default: this process's last (-1 on a single CPU).
+
+    A real drive answers every SYNC whatever the host does. On a VM the hypervisor stops one
+    vCPU at a time for 5-20 ms, a few dozen times an hour and sometimes several times in
+    100 ms: with the simulator on a CPU of its own, each such stop is a drive that goes
+    silent while the master runs on, which no firmware does, and a burst of them filled the
+    bench profile's PDO-missing rules in 4 of 4 hours on the 2-vCPU EPYC (2.3-22.2 min). On
+    the daemon's CPU the same stop stops the master too: the daemon sees a late wake-up
+    (overruns, missed cycles), as on a host without a real-time kernel."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return cpus[-1] if len(cpus) > 1 else -1
+
+
 def steal_s() -> float:
     """CPU time the hypervisor gave to others while this VM wanted it, all CPUs, seconds
     (/proc/stat's steal; 0.0 where the kernel does not count it)."""
@@ -235,9 +249,11 @@ def main() -> int:
     parser.add_argument(
         "--cpu",
         type=int,
-        default=-1,
-        help="pin both cycles, the daemon's (daemon.cpu) and the simulator's, to this CPU "
-        "(default: each where the kernel puts it): a stall of that CPU then stops both",
+        default=shared_cpu(),
+        help="pin both cycles, the daemon's (daemon.cpu) and the simulator's, to this CPU, "
+        "so that a stall of that CPU stops both, as a host's stall stops the master and "
+        "never the drive alone (default: the last CPU of this process; -1: each where the "
+        "kernel puts it, docs/reliability.md)",
     )
     args = parser.parse_args()
     cpus = sorted(os.sched_getaffinity(0))
@@ -435,11 +451,9 @@ def main() -> int:
         else:
             print(f"the run's telemetry and logs are kept in {tmpdir}", file=sys.stderr)
     print(f"## Soak: {args.minutes:g} min of continuous gait at 1 kHz against firmware_sim\n")
-    pinned = f" --cpu {args.cpu}" if args.cpu != -1 else ""
+    pinned = f" --cpu {args.cpu}" if args.cpu != -1 else " --cpu -1"
     print(f"Command: `.venv/bin/python tools/soak.py --minutes {args.minutes:g}{pinned}`\n")
-    print(
-        f"- both cycles on CPU {args.cpu}" if pinned else "- the cycles on any CPU (not pinned)"
-    )
+    print(f"- both cycles on CPU {args.cpu}" if args.cpu != -1 else "- the cycles on any CPU")
     print(f"- {result['loop_cycles']} cycles, {gaits} gait commands of 20 cycles")
     print(
         f"- RSS after {args.warmup_s:g} s of warm-up: {fmt_mb(result['rss_mb_after_warmup_first'])}"
