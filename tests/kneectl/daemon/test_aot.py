@@ -5,6 +5,7 @@ running it on the bus: tests/integration/test_daemon_aot.py.)"""
 from __future__ import annotations
 
 import json
+import shutil
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -156,7 +157,7 @@ def test_a_compiler_without_cxx_is_named_as_what_the_build_lacks(
     guest with gcc but not g++ failed the build with pycc's own conda advice (install-vm,
     2026-12-24); the check names the C++ compiler instead, before the build."""
     cc = fake_compiler(tmp_path, takes_cxx)
-    monkeypatch.setattr(aot.shutil, "which", lambda name: str(cc))
+    monkeypatch.setattr(shutil, "which", lambda name: str(cc))
     assert aot.compiles_cxx(str(cc)) is takes_cxx
     missing = aot.missing_toolchain()
     assert ("a C++ compiler" in missing) is not takes_cxx, missing
