@@ -71,7 +71,7 @@ def shared_cpu() -> int:
     vCPU at a time for 5-20 ms, a few dozen times an hour and sometimes several times in
     100 ms: with the simulator on a CPU of its own, each such stop is a drive that goes
     silent while the master runs on, which no firmware does, and a burst of them filled the
-    bench profile's PDO-missing rules in 4 of 4 hours on the 2-vCPU EPYC (2.3-22.2 min). On
+    bench profile's PDO-missing rules in 4 of 4 runs on the 2-vCPU EPYC (at 2.3-22.2 min). On
     the daemon's CPU the same stop stops the master too: the daemon sees a late wake-up
     (overruns, missed cycles), as on a host without a real-time kernel."""
     cpus = sorted(os.sched_getaffinity(0))
