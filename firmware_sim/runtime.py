@@ -174,7 +174,6 @@ class RealtimeSetup:
     scheduler: str = "SCHED_OTHER"
     timer_slack_ns: int | None = None
     memory_locked: bool = False
-    cpu: int | None = None  # the CPU the cycle's thread is pinned to (None: any)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -341,7 +340,6 @@ class Simulator:
         if cpu >= 0:
             try:
                 os.sched_setaffinity(0, {cpu})
-                rt.cpu = cpu
             except OSError as exc:
                 rt.warnings.append(f"could not pin the cycle's thread to CPU {cpu}: {exc.strerror}")
         ready.set()
