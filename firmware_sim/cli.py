@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -23,6 +22,7 @@ from typing import NoReturn
 
 from firmware_sim import __version__
 from firmware_sim.bus import BusSpecError, parse_bus_spec
+from firmware_sim.cpus import ANY_CPU, cpu_refusal
 from firmware_sim.faults import FAULTS, Injection, InjectionError, parse_injection
 from firmware_sim.monitor import Monitor
 from firmware_sim.objects import SdoAbort
@@ -52,9 +52,9 @@ def _cpu(text: str) -> int:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    allowed = sorted(os.sched_getaffinity(0))
-    if value != -1 and value not in allowed:
-        raise argparse.ArgumentTypeError(f"CPU {value} is not one of this process's CPUs {allowed}")
+    refusal = cpu_refusal(value)
+    if refusal is not None:
+        raise argparse.ArgumentTypeError(refusal)
     return value
 
 
@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "firmware is never delayed by the host's load; where not permitted, normal "
                    "scheduling with a warning; 0: normal scheduling "
                    f"(default {DEFAULT_RT_PRIORITY})")
-    p.add_argument("--cpu", type=_cpu, default=-1, metavar="N",
+    p.add_argument("--cpu", type=_cpu, default=ANY_CPU, metavar="N",
                    help="pin the cycle's thread to CPU N (default: any). On a VM, the CPU of "
                    "the daemon's cycle (daemon.cpu) makes a stall of that CPU stop both, as a "
                    "host stall does with a real drive (docs/firmware_sim.md)")

@@ -8,7 +8,11 @@
 * :func:`running_firmware_sim`: firmware_sim as a subprocess on a bus, yielded once both
   nodes' boot-up messages were seen on that bus (within ``$KNEECTL_TEST_BOOT_TIMEOUT_S``,
   default 60 s), and always stopped (SIGTERM, then SIGKILL) when the block ends, failing or
-  not.
+  not. Its cycle is pinned to :func:`bench_cpu`, the CPU of the daemon's cycle in the
+  integration tests (``daemon.cpu``), unless the test gives ``--cpu`` itself.
+* :func:`bench_cpu`: ``$KNEECTL_TEST_CPU``, default ``firmware_sim.cpus.shared_cpu()`` (this
+  process's last CPU; -1, not pinned, on one CPU): a stall of that CPU stops master and
+  drive together, as a host's stall does with real firmware (firmware_sim/cpus.py says why).
 * :class:`FrameRecorder`: a python-can listener that keeps every frame with its arrival time.
 
 Open test buses with :func:`open_test_bus` (``firmware_sim.bus.open_bus``): on udp_multicast a
@@ -32,17 +36,20 @@ from pathlib import Path
 import can
 
 from firmware_sim.bus import BusSpec, open_bus, parse_bus_spec
+from firmware_sim.cpus import cpu_refusal, shared_cpu
 from kneectl.bus.nmt import wait_for_bootups
 
 __all__ = [
     "ENV_BOOT_TIMEOUT",
     "ENV_BUS",
+    "ENV_CPU",
     "ENV_PERIOD",
     "REPO_ROOT",
     "Frame",
     "FrameRecorder",
     "SimProcess",
     "StartSim",
+    "bench_cpu",
     "open_test_bus",
     "running_firmware_sim",
     "sync_period_s",
@@ -51,6 +58,7 @@ __all__ = [
 
 ENV_BUS = "KNEECTL_TEST_BUS"
 ENV_PERIOD = "KNEECTL_TEST_PERIOD_S"
+ENV_CPU = "KNEECTL_TEST_CPU"  # -1: neither cycle pinned
 REPO_ROOT = Path(__file__).resolve().parent.parent
 ENV_BOOT_TIMEOUT = "KNEECTL_TEST_BOOT_TIMEOUT_S"  # e.g. 900 in an emulated VM
 BOOT_TIMEOUT_S = 60.0
@@ -67,6 +75,21 @@ def sync_period_s() -> float:
     if not 1e-4 <= period <= 1.0:
         raise ValueError(f"{ENV_PERIOD}={text!r}: expected a period in [0.0001, 1] s")
     return period
+
+
+def bench_cpu() -> int:
+    """The CPU of both cycles in bus tests (see the module docstring)."""
+    text = os.environ.get(ENV_CPU, "")
+    if not text:
+        return shared_cpu()
+    try:
+        cpu = int(text)
+    except ValueError:
+        raise ValueError(f"{ENV_CPU}={text!r}: expected a CPU number, or -1") from None
+    refusal = cpu_refusal(cpu)
+    if refusal is not None:
+        raise ValueError(f"{ENV_CPU}={text!r}: {refusal}")
+    return cpu
 
 
 def unique_bus_spec() -> BusSpec:
@@ -218,8 +241,9 @@ def running_firmware_sim(
     warm_numba_cache()
     watcher = open_test_bus(spec)
     log = log_path.open("wb")
+    pin = () if "--cpu" in args else ("--cpu", str(bench_cpu()))
     proc = subprocess.Popen(
-        _command(["--bus", str(spec), *args]),
+        _command(["--bus", str(spec), *pin, *args]),
         stdout=log,
         stderr=subprocess.STDOUT,
         cwd=REPO_ROOT,

@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 from bench_loop import run_bare  # noqa: E402
 
+from firmware_sim.cpus import cpu_refusal, shared_cpu  # noqa: E402
 from kneectl.bus.nmt import wait_for_bootups  # noqa: E402
 from kneectl.bus.spec import BusSpec, open_bus  # noqa: E402
 from kneectl.config import (  # noqa: E402
@@ -62,20 +63,6 @@ RSS_LIMIT_MB = 1.0
 # memory, drops and faults of the software over time, not this VM's scheduling; overruns are
 # counted and compared with the bare reference loop instead of ending the run.
 SOAK_EDITS = {"limits.overruns_in_row": most_lost_cycles(0.001)}  # the envelope's most: 200 ms
-
-
-def shared_cpu() -> int:
-    """The CPU both cycles share by default: this process's last (-1 on a single CPU).
-
-    A real drive answers every SYNC whatever the host does. On a VM the hypervisor stops one
-    vCPU at a time for 5-20 ms, a few dozen times an hour and sometimes several times in
-    100 ms: with the simulator on a CPU of its own, each such stop is a drive that goes
-    silent while the master runs on, which no firmware does, and a burst of them filled the
-    bench profile's PDO-missing rules in 4 of 4 runs on the 2-vCPU EPYC (at 2.3-22.2 min). On
-    the daemon's CPU the same stop stops the master too: the daemon sees a late wake-up
-    (overruns, missed cycles), as on a host without a real-time kernel."""
-    cpus = sorted(os.sched_getaffinity(0))
-    return cpus[-1] if len(cpus) > 1 else -1
 
 
 def steal_s() -> float:
@@ -256,9 +243,9 @@ def main() -> int:
         "kernel puts it, docs/reliability.md)",
     )
     args = parser.parse_args()
-    cpus = sorted(os.sched_getaffinity(0))
-    if args.cpu != -1 and args.cpu not in cpus:
-        parser.error(f"--cpu {args.cpu}: not one of this process's CPUs {cpus}")
+    refusal = cpu_refusal(args.cpu)
+    if refusal is not None:
+        parser.error(f"--cpu {args.cpu}: {refusal}")
     pid = os.getpid() & 0xFFFF
     spec = BusSpec("udp_multicast", f"239.205.{pid >> 8}.{pid & 0xFF}")
     seconds = args.minutes * 60.0

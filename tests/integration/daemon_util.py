@@ -43,6 +43,7 @@ from tests.busutil import (
     REPO_ROOT,
     Frame,
     FrameRecorder,
+    bench_cpu,
     open_test_bus,
     sync_period_s,
 )
@@ -188,6 +189,7 @@ def daemon_config(tmp_path: Path, edits: dict[str, Any] | None = None) -> Path:
         "daemon.drive_heartbeat_consumer_ms": max(50, round(50 * scale)),
         "bus.heartbeat_period_ms": heartbeat_ms_at(period),
         "simulator.master_heartbeat_timeout_ms": max(100, round(100 * scale)),
+        "daemon.cpu": bench_cpu(),  # firmware_sim's too (tests/busutil.py)
     }
     if period > FAST_PERIOD_MAX_S:
         timing.update(slow_period_gains(period))
