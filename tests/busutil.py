@@ -13,6 +13,7 @@
 * :func:`bench_cpu`: ``$KNEECTL_TEST_CPU``, default ``firmware_sim.cpus.shared_cpu()`` (this
   process's last CPU; -1, not pinned, on one CPU): a stall of that CPU stops master and
   drive together, as a host's stall does with real firmware (firmware_sim/cpus.py says why).
+* :func:`threads_pinned_to`: the threads of a process pinned to one CPU alone.
 * :class:`FrameRecorder`: a python-can listener that keeps every frame with its arrival time.
 
 Open test buses with :func:`open_test_bus` (``firmware_sim.bus.open_bus``): on udp_multicast a
@@ -53,6 +54,7 @@ __all__ = [
     "open_test_bus",
     "running_firmware_sim",
     "sync_period_s",
+    "threads_pinned_to",
     "unique_bus_spec",
 ]
 
@@ -90,6 +92,12 @@ def bench_cpu() -> int:
     if refusal is not None:
         raise ValueError(f"{ENV_CPU}={text!r}: {refusal}")
     return cpu
+
+
+def threads_pinned_to(pid: int, cpu: int) -> list[int]:
+    """The threads of process ``pid`` that may run on ``cpu`` and nowhere else."""
+    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    return [t for t in tids if os.sched_getaffinity(t) == {cpu}]
 
 
 def unique_bus_spec() -> BusSpec:

@@ -15,7 +15,7 @@ import pytest
 
 from firmware_sim.bus import BusSpec
 from firmware_sim.faults import FAULTS
-from tests.busutil import REPO_ROOT, SimProcess, StartSim, open_test_bus
+from tests.busutil import REPO_ROOT, SimProcess, StartSim, open_test_bus, threads_pinned_to
 
 
 def run_cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
@@ -74,9 +74,8 @@ def test_cpu_pins_the_cycle_thread_alone(start_firmware_sim: StartSim) -> None:
     cpu = max(os.sched_getaffinity(0))
     sim: SimProcess = start_firmware_sim("--cpu", str(cpu))
     try:
-        tids = [int(t) for t in os.listdir(f"/proc/{sim.proc.pid}/task")]
-        pinned = [t for t in tids if os.sched_getaffinity(t) == {cpu}]
-        assert len(pinned) == 1, (tids, [os.sched_getaffinity(t) for t in tids])
+        pinned = threads_pinned_to(sim.proc.pid, cpu)
+        assert len(pinned) == 1, pinned
         if os.geteuid() == 0:  # SCHED_FIFO permitted: the pinned thread is the cycle's
             assert os.sched_getscheduler(pinned[0]) == os.SCHED_FIFO
     finally:

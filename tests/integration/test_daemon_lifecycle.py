@@ -20,7 +20,7 @@ import pytest
 from kneectl.bus import cia402
 from kneectl.bus.spec import BusSpec
 from kneectl.daemon.cli import daemon_argv
-from tests.busutil import REPO_ROOT, SimProcess, bench_cpu, sync_period_s
+from tests.busutil import REPO_ROOT, SimProcess, bench_cpu, sync_period_s, threads_pinned_to
 from tests.integration.daemon_util import (
     DRIVE_EMCY,
     DRIVE_RPDO1,
@@ -167,12 +167,6 @@ def test_a_second_daemon_on_the_same_socket_is_refused(
         assert status["state"] == "READY" or status["fault"]["reason"] in timing, status
 
 
-def _threads_on_only(pid: int, cpu: int) -> list[int]:
-    """The threads of process ``pid`` that may run on ``cpu`` and nowhere else."""
-    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-    return [t for t in tids if os.sched_getaffinity(t) == {cpu}]
-
-
 @pytest.mark.skipif(bench_cpu() < 0, reason="one CPU (or $KNEECTL_TEST_CPU=-1): nothing pinned")
 def test_the_bench_puts_both_cycles_on_one_cpu(firmware_sim: SimProcess, tmp_path: Path) -> None:
     """The bus tests pin the daemon's cycle (daemon.cpu) and firmware_sim's to the same CPU,
@@ -182,7 +176,7 @@ def test_the_bench_puts_both_cycles_on_one_cpu(firmware_sim: SimProcess, tmp_pat
     cpu = bench_cpu()
     with running_daemon(firmware_sim.spec, tmp_path) as daemon:
         for pid in (daemon.proc.pid, firmware_sim.proc.pid):
-            pinned = _threads_on_only(pid, cpu)
+            pinned = threads_pinned_to(pid, cpu)
             assert len(pinned) == 1, (pid, pinned)
             if os.geteuid() == 0 and not os.environ.get("KNEECTL_TEST_NO_RT"):
                 assert os.sched_getscheduler(pinned[0]) == os.SCHED_FIFO, pid
